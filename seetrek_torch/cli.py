@@ -1,0 +1,114 @@
+"""Command line: ``seetrek VIDEO... --out DIR`` and ``seetrek build-detector``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Optional, Sequence
+
+import torch
+import torch.nn.functional as F
+from torchvision.io import write_png
+from torchvision.utils import make_grid
+
+from .config import SELECTION_METHODS, SeeTrekConfig
+from .errors import SeeTrekError
+
+__all__ = ["main", "write_outputs", "contact_sheet"]
+
+
+def contact_sheet(images: list[torch.Tensor], columns: int = 5) -> torch.Tensor:
+    """All K + 2 images in one grid (resized to the first image's size): (3, H', W') uint8."""
+    size = images[0].shape[-2:]
+    same = [img if img.shape[-2:] == size else F.interpolate(img[None].float(), size=tuple(size))[0].byte() for img in images]
+    return make_grid(torch.stack(same), nrow=columns, padding=4, pad_value=255)
+
+
+def write_outputs(result, out_dir: Path) -> None:
+    """Keyframe PNGs, bev.png, trajectory_3d.png, prompt.txt, analysis.json and contact_sheet.png."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for i, (frame, number) in enumerate(zip(result.keyframes, result.keyframe_indices.tolist())):
+        write_png(frame, str(out_dir / f"keyframe_{i:02d}_frame{number:06d}.png"))
+    write_png(result.bev, str(out_dir / "bev.png"))
+    write_png(result.trajectory_3d, str(out_dir / "trajectory_3d.png"))
+    (out_dir / "prompt.txt").write_text(result.prompt + "\n", encoding="utf-8")
+    (out_dir / "analysis.json").write_text(json.dumps(result.analysis.to_dict()), encoding="utf-8")
+    write_png(contact_sheet(result.images()), str(out_dir / "contact_sheet.png"))
+
+
+def _intrinsics(value: Optional[str]):
+    """``fx,fy,cx,cy`` or a JSON file holding a 3x3 matrix, a 4-list or an {fx, fy, cx, cy} object."""
+    if value is None:
+        return None
+    if Path(value).is_file():
+        return json.loads(Path(value).read_text(encoding="utf-8"))
+    try:
+        return [float(v) for v in value.split(",")]
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"--intrinsics: expected fx,fy,cx,cy or a JSON file, got {value!r}") from exc
+
+
+def _run(argv: Sequence[str]) -> int:
+    defaults = SeeTrekConfig()
+    parser = argparse.ArgumentParser(prog="seetrek", description="See&Trek spatial prompts from videos.")
+    parser.add_argument("videos", nargs="+", metavar="VIDEO")
+    parser.add_argument("--out", required=True, type=Path, help="output directory (one folder per video)")
+    parser.add_argument("--interval", type=int, default=defaults.interval, help="sample every N-th frame")
+    parser.add_argument("--keyframes", type=int, default=defaults.keyframes, help="number of keyframes K")
+    parser.add_argument("--selection", choices=SELECTION_METHODS, default=defaults.selection)
+    parser.add_argument("--intrinsics", type=_intrinsics, default=None, help="fx,fy,cx,cy or a JSON file")
+    parser.add_argument("--question", default=None, help="question appended to the prompt")
+    parser.add_argument("--detector", default=defaults.detector, help="'yolo26n' or a YOLO .onnx path")
+    args = parser.parse_args(argv)
+
+    from .module import SeeTrek
+
+    try:
+        model = SeeTrek(
+            interval=args.interval, keyframes=args.keyframes, selection=args.selection,
+            intrinsics=args.intrinsics, detector=args.detector, show_progress=True,
+        )
+    except SeeTrekError as exc:
+        print(f"seetrek: error: {exc}", file=sys.stderr)
+        return 2
+    failures = 0
+    for video in args.videos:
+        out_dir = args.out / Path(video).stem
+        try:
+            write_outputs(model(video, question=args.question), out_dir)
+        except SeeTrekError as exc:
+            failures += 1
+            print(f"seetrek: error: {video}: {exc}", file=sys.stderr)
+            continue
+        print(f"{video}: outputs in {out_dir}")
+    if failures:
+        print(f"seetrek: {failures} of {len(args.videos)} video(s) failed", file=sys.stderr)
+    return 1 if failures else 0
+
+
+def _build_detector(argv: Sequence[str]) -> int:
+    parser = argparse.ArgumentParser(prog="seetrek build-detector", description="Export the default YOLO26n to ONNX once.")
+    parser.add_argument("--force", action="store_true", help="rebuild even if the model exists")
+    args = parser.parse_args(argv)
+    from .detector_build import build_detector
+
+    try:
+        path = build_detector(force=args.force)
+    except SeeTrekError as exc:
+        print(f"seetrek build-detector: error: {exc}", file=sys.stderr)
+        return 1
+    print(f"detector: {path}")
+    return 0
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["build-detector"]:
+        return _build_detector(argv[1:])
+    return _run(argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

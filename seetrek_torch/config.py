@@ -1,0 +1,95 @@
+"""One configuration dataclass for the whole pipeline, with the paper's defaults."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from .errors import ConfigError
+
+__all__ = ["SeeTrekConfig", "SELECTION_METHODS"]
+
+SELECTION_METHODS = ("balanced", "topk", "temporal", "uniform")
+
+
+@dataclass(frozen=True)
+class SeeTrekConfig:
+    """Settings of See&Trek. Defaults follow the paper (N=4, K=8, Balanced-TopK, YOLO at 640).
+
+    Attributes:
+        interval: sample every ``interval``-th source frame (the paper's N).
+        keyframes: number of keyframes to select (the paper's K).
+        selection: ``"balanced"`` (Balanced-TopK, eq. 1-2), ``"topk"``, ``"temporal"``
+            (Temporal-TopK) or ``"uniform"``.
+        detector: ``"yolo26n"`` (built by ``seetrek build-detector``) or a path to any YOLO ONNX file.
+        detector_size: long side of the detector input in pixels.
+        confidence: detection score threshold.
+        iou: NMS IoU threshold (only for heads that need NMS).
+        intrinsics: camera matrix as a 3x3 nested list or ``(fx, fy, cx, cy)`` at source resolution;
+            ``None`` assumes ``fov_degrees`` of horizontal field of view.
+        fov_degrees: assumed horizontal field of view when ``intrinsics`` is None. 60 degrees is
+            typical of the phone and RGB-D cameras behind ScanNet and ARKitScenes.
+        odometry_width: frames wider than this are downscaled once for odometry.
+        max_features: keypoints per frame for odometry.
+        scale: ``"unit"`` gives every odometry step unit length, as in the paper.
+        bev_plane: ``"xz"`` projects onto the ground plane of the first camera (top-down);
+            ``"xy"`` reproduces the paper's literal X-Y plot.
+        reader: ``"auto"``, ``"decord"`` or ``"pyav"``.
+        chunk_size: sampled frames decoded and processed together.
+        preset: name or path of a preset in ``transforms/`` (prompt sentences and image options).
+        show_progress: draw a progress bar over frames.
+    """
+
+    interval: int = 4
+    keyframes: int = 8
+    selection: str = "balanced"
+    detector: str = "yolo26n"
+    detector_size: int = 640
+    confidence: float = 0.25
+    iou: float = 0.7
+    intrinsics: Any = None
+    fov_degrees: float = 60.0
+    odometry_width: int = 640
+    max_features: int = 1000
+    scale: str = "unit"
+    bev_plane: str = "xz"
+    reader: str = "auto"
+    chunk_size: int = 8
+    preset: str = "default"
+    show_progress: bool = False
+
+    def __post_init__(self) -> None:
+        checks = [
+            (isinstance(self.interval, int) and self.interval >= 1, "interval must be an int >= 1"),
+            (isinstance(self.keyframes, int) and self.keyframes >= 1, "keyframes must be an int >= 1"),
+            (self.selection in SELECTION_METHODS, f"selection must be one of {SELECTION_METHODS}"),
+            (isinstance(self.detector_size, int) and self.detector_size >= 32 and self.detector_size % 32 == 0,
+             "detector_size must be a multiple of 32, >= 32"),
+            (0.0 <= self.confidence <= 1.0, "confidence must lie in [0, 1]"),
+            (0.0 < self.iou <= 1.0, "iou must lie in (0, 1]"),
+            (0.0 < self.fov_degrees < 180.0, "fov_degrees must lie in (0, 180)"),
+            (self.odometry_width >= 64, "odometry_width must be >= 64"),
+            (self.max_features >= 16, "max_features must be >= 16"),
+            (self.scale in ("unit",), "scale must be 'unit'"),
+            (self.bev_plane in ("xz", "xy"), "bev_plane must be 'xz' or 'xy'"),
+            (self.reader in ("auto", "decord", "pyav"), "reader must be 'auto', 'decord' or 'pyav'"),
+            (self.chunk_size >= 1, "chunk_size must be >= 1"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ConfigError(f"SeeTrekConfig: {message}")
+
+    def replace(self, **overrides: Any) -> "SeeTrekConfig":
+        """Return a copy with ``overrides`` applied; unknown names raise ConfigError."""
+        known = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(overrides) - known)
+        if unknown:
+            raise ConfigError(f"SeeTrekConfig: unknown option(s) {unknown}; known: {sorted(known)}")
+        return dataclasses.replace(self, **overrides)
+
+    def analysis_key(self) -> dict:
+        """The settings that change a VideoAnalysis (for caching): everything but selection/drawing."""
+        names = ("interval", "detector", "detector_size", "confidence", "iou", "intrinsics",
+                 "fov_degrees", "odometry_width", "max_features", "scale")
+        return {name: getattr(self, name) for name in names}

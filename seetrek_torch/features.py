@@ -1,0 +1,210 @@
+"""A fast binary local feature in torch: Harris corners, cell NMS, oriented BRIEF descriptors."""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Optional
+
+import torch
+import torch.nn.functional as F
+from kornia.core.check import KORNIA_CHECK_SHAPE
+from kornia.filters import gaussian_blur2d
+
+__all__ = ["BinaryFeatures", "harris_response", "detect_corners", "describe", "brief_pattern", "rotated_patterns"]
+
+
+def _box_sum(x: torch.Tensor, radius: int) -> torch.Tensor:
+    """Sum over a (2r+1)^2 window with zero padding; shifted adds beat CPU pooling and conv here."""
+    h, w = x.shape[-2:]
+    padded = F.pad(x, (radius, radius, 0, 0))
+    rows = sum(padded[..., :, i : i + w] for i in range(2 * radius + 1))
+    padded = F.pad(rows, (0, 0, radius, radius))
+    return sum(padded[..., i : i + h, :] for i in range(2 * radius + 1))
+
+
+def harris_response(grey: torch.Tensor, k: float = 0.04, radius: int = 2) -> torch.Tensor:
+    """Harris corner response.
+
+    Args:
+        grey: (B, 1, H, W) float image.
+        k: Harris sensitivity.
+        radius: half-size of the structure-tensor window.
+
+    Returns:
+        (B, 1, H, W) response, zero on the one-pixel border.
+    """
+    gx = F.pad(grey[..., :, 2:] - grey[..., :, :-2], (1, 1, 0, 0))
+    gy = F.pad(grey[..., 2:, :] - grey[..., :-2, :], (0, 0, 1, 1))
+    tensor = _box_sum(torch.cat([gx * gx, gy * gy, gx * gy], dim=1), radius)
+    a, b, c = tensor.unbind(dim=1)
+    return (a * b - c * c - k * (a + b) ** 2).unsqueeze(1)
+
+
+def detect_corners(
+    response: torch.Tensor, max_keypoints: int, cell: int = 8, border: int = 16, threshold: float = 1e-7
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Strongest local maxima, at most one per ``cell`` x ``cell`` block, with sub-pixel positions.
+
+    Args:
+        response: (B, 1, H, W) corner response.
+        max_keypoints: N, keypoints kept per image.
+        cell: block size of the non-maximum suppression; also spreads keypoints over the image.
+        border: pixels at the image border where no keypoint is placed (room for descriptors).
+        threshold: minimum response; blank images yield no keypoints.
+
+    Returns:
+        keypoints (B, N, 2) float x, y; scores (B, N); mask (B, N) bool, False for padding.
+    """
+    KORNIA_CHECK_SHAPE(response, ["B", "1", "H", "W"])
+    bsz, _, h, w = response.shape
+    r = response.clone()
+    r[..., :border, :] = 0
+    r[..., h - border :, :] = 0
+    r[..., :, :border] = 0
+    r[..., :, w - border :] = 0
+    peak, index = F.max_pool2d(r, cell, cell, ceil_mode=True, return_indices=True)
+    peak, index = peak.flatten(1), index.flatten(1)
+    flat = r.flatten(1)
+    y, x = index // w, index % w
+    # a cell maximum must also beat its 8 neighbours, else two cells share one corner
+    is_peak = peak > threshold
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy or dx:
+                neighbour = flat.gather(1, ((y + dy).clamp(0, h - 1) * w + (x + dx).clamp(0, w - 1)))
+                is_peak &= peak >= neighbour
+    n = min(max_keypoints, peak.shape[1])
+    score, order = torch.where(is_peak, peak, torch.zeros_like(peak)).topk(n, dim=1)
+    y, x = y.gather(1, order), x.gather(1, order)
+    mask = score > threshold
+
+    def at(dy: int, dx: int) -> torch.Tensor:
+        return flat.gather(1, (y + dy).clamp(0, h - 1) * w + (x + dx).clamp(0, w - 1))
+
+    # quadratic fit of the response around the peak gives the sub-pixel offset
+    centre = at(0, 0)
+    offsets = []
+    for lo, hi in ((at(0, -1), at(0, 1)), (at(-1, 0), at(1, 0))):
+        curvature = lo + hi - 2 * centre
+        step = torch.where(curvature < 0, 0.5 * (lo - hi) / curvature.clamp(max=-1e-12), torch.zeros_like(lo))
+        offsets.append(step.clamp(-0.5, 0.5))
+    keypoints = torch.stack([x + offsets[0], y + offsets[1]], dim=-1).float()
+    return keypoints, score, mask
+
+
+def brief_pattern(bits: int = 256, patch_size: int = 31, seed: int = 0) -> torch.Tensor:
+    """Pairs of test points, isotropic Gaussian around the keypoint (BRIEF's G II layout).
+
+    Returns:
+        (bits, 2, 2) offsets in pixels: [pair, point a/b, (x, y)], inside the patch radius.
+    """
+    generator = torch.Generator().manual_seed(seed)
+    radius = patch_size // 2
+    points = torch.randn(bits, 2, 2, generator=generator) * (patch_size / 5.0)
+    return points.clamp(-radius, radius)
+
+
+def _orientation(grey: torch.Tensor, keypoints: torch.Tensor, radius: int) -> torch.Tensor:
+    """Intensity-centroid angle of a disc around each keypoint: (B, N) radians."""
+    steps = torch.arange(-radius, radius + 1, 2, dtype=torch.float32)
+    dy, dx = torch.meshgrid(steps, steps, indexing="ij")
+    inside = dx**2 + dy**2 <= radius**2
+    offsets = torch.stack([dx[inside], dy[inside]], dim=-1)
+    values = _sample(grey, keypoints[:, :, None, :] + offsets)
+    m10 = (values * offsets[:, 0]).sum(-1)
+    m01 = (values * offsets[:, 1]).sum(-1)
+    return torch.atan2(m01, m10)
+
+
+def _sample(image: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Bilinear samples of (B, 1, H, W) at pixel points (B, N, S, 2) -> (B, N, S)."""
+    h, w = image.shape[-2:]
+    scale = torch.tensor([2.0 / (w - 1), 2.0 / (h - 1)])
+    grid = points * scale - 1.0
+    return F.grid_sample(image, grid, mode="bilinear", align_corners=True).squeeze(1)
+
+
+def rotated_patterns(pattern: torch.Tensor, bins: int) -> torch.Tensor:
+    """Integer test-point offsets of ``pattern`` rotated to ``bins`` evenly spaced angles.
+
+    Returns:
+        (bins, D, 2, 2) long offsets [angle bin, pair, point a/b, (x, y)].
+    """
+    theta = torch.arange(bins, dtype=torch.float32) * (2 * math.pi / bins)
+    cos, sin = torch.cos(theta)[:, None, None], torch.sin(theta)[:, None, None]
+    x, y = pattern[..., 0], pattern[..., 1]
+    return torch.stack([cos * x - sin * y, sin * x + cos * y], dim=-1).round().long()
+
+
+def describe(smoothed: torch.Tensor, keypoints: torch.Tensor, angles: torch.Tensor, patterns: torch.Tensor) -> torch.Tensor:
+    """Oriented BRIEF descriptors as +-1 floats, so L2 matchers are exact Hamming matchers.
+
+    Test points are looked up at whole pixels of the blurred image with the pattern rotated to the
+    nearest of the precomputed angles, as ORB does: a gather costs a tenth of bilinear sampling.
+
+    Args:
+        smoothed: (B, 1, H, W) blurred grey image.
+        keypoints: (B, N, 2) x, y pixels, at least the pattern radius away from the border.
+        angles: (B, N) radians.
+        patterns: (A, D, 2, 2) offsets from :func:`rotated_patterns`.
+
+    Returns:
+        (B, N, D) float, each entry -1 or +1.
+    """
+    bsz, n = keypoints.shape[:2]
+    h, w = smoothed.shape[-2:]
+    bins = patterns.shape[0]
+    table = (patterns[..., 1] * w + patterns[..., 0]).flatten(1)
+    which = torch.round(angles * (bins / (2 * math.pi))).long() % bins
+    centre = keypoints.round().long()
+    base = centre[..., 1].clamp(0, h - 1) * w + centre[..., 0].clamp(0, w - 1)
+    index = (base[..., None] + table[which]).clamp(0, h * w - 1)
+    values = smoothed.flatten(1).gather(1, index.flatten(1)).reshape(bsz, n, -1, 2)
+    return torch.where(values[..., 0] < values[..., 1], 1.0, -1.0)
+
+
+class BinaryFeatures(torch.nn.Module):
+    """Harris corners with oriented BRIEF descriptors, batched over frames.
+
+    ``forward(grey)`` takes (B, 1, H, W) float grey images in [0, 1] and returns a dict:
+    ``keypoints`` (B, N, 2) x, y pixels, ``scores`` (B, N), ``descriptors`` (B, N, D) +-1 floats,
+    ``mask`` (B, N) bool (False marks padding where an image has fewer than N corners).
+    """
+
+    default_conf: dict[str, Any] = {
+        "max_keypoints": 1000,
+        "cell": 8,
+        "border": 18,
+        "harris_k": 0.04,
+        "window_radius": 2,
+        "threshold": 1e-7,
+        "bits": 256,
+        "patch_size": 31,
+        "blur_sigma": 2.0,
+        "angle_bins": 32,
+        "orientation_radius": 12,
+        "seed": 0,
+    }
+
+    def __init__(self, **conf: Any) -> None:
+        super().__init__()
+        unknown = set(conf) - set(self.default_conf)
+        if unknown:
+            raise ValueError(f"BinaryFeatures: unknown option(s) {sorted(unknown)}")
+        self.conf = {**self.default_conf, **conf}
+        c = self.conf
+        pattern = brief_pattern(c["bits"], c["patch_size"], c["seed"])
+        self.register_buffer("patterns", rotated_patterns(pattern, c["angle_bins"]), persistent=False)
+
+    @torch.no_grad()
+    def forward(self, grey: torch.Tensor) -> dict[str, torch.Tensor]:
+        KORNIA_CHECK_SHAPE(grey, ["B", "1", "H", "W"])
+        c = self.conf
+        response = harris_response(grey, c["harris_k"], c["window_radius"])
+        keypoints, scores, mask = detect_corners(response, c["max_keypoints"], c["cell"], c["border"], c["threshold"])
+        sigma = c["blur_sigma"]
+        size = 2 * math.ceil(2 * sigma) + 1
+        smoothed = gaussian_blur2d(grey, (size, size), (sigma, sigma))
+        angles = _orientation(smoothed, keypoints, c["orientation_radius"])
+        descriptors = describe(smoothed, keypoints, angles, self.patterns)
+        return {"keypoints": keypoints, "scores": scores, "descriptors": descriptors, "mask": mask}

@@ -1,0 +1,109 @@
+"""Trajectory images: the bird's-eye view and the 3D path, time-coloured, as uint8 tensors."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import torch
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.cm import ScalarMappable
+from matplotlib.collections import LineCollection
+from matplotlib.colors import Normalize
+from matplotlib.figure import Figure
+from mpl_toolkits.mplot3d.art3d import Line3DCollection
+
+from .colors import viridis
+
+__all__ = ["render_bev", "render_trajectory_3d"]
+
+_DPI = 100
+
+
+def _figure(size: tuple[int, int]) -> Figure:
+    height, width = size
+    return Figure(figsize=(width / _DPI, height / _DPI), dpi=_DPI)
+
+
+def _to_tensor(fig: Figure) -> torch.Tensor:
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    rgba = np.asarray(canvas.buffer_rgba())
+    return torch.from_numpy(rgba[..., :3].copy()).permute(2, 0, 1).contiguous()
+
+
+def _colorbar(fig: Figure, ax, frame_numbers: Sequence[int], **kw) -> None:
+    norm = Normalize(vmin=frame_numbers[0], vmax=max(frame_numbers[-1], frame_numbers[0] + 1))
+    bar = fig.colorbar(ScalarMappable(norm=norm, cmap="viridis"), ax=ax, **kw)
+    bar.set_label("frame")
+
+
+def render_bev(
+    positions: torch.Tensor,
+    frame_numbers: Sequence[int],
+    keyframes: torch.Tensor,
+    size: tuple[int, int],
+    plane: str = "xz",
+) -> torch.Tensor:
+    """Top-down view of the camera path.
+
+    Args:
+        positions: (M, 3) camera centres in the first camera's frame (x right, y down, z forward).
+        frame_numbers: M source frame numbers, for the colour bar and the keyframe labels.
+        keyframes: (K,) long positions into the M frames to mark and label.
+        size: (H, W) of the image.
+        plane: ``"xz"`` (ground plane, forward up the page) or ``"xy"`` (the paper's literal X-Y plot).
+
+    Returns:
+        (3, H, W) uint8 RGB.
+    """
+    p = positions.double().numpy()
+    u, v = (p[:, 0], p[:, 2]) if plane == "xz" else (p[:, 0], p[:, 1])
+    colors = viridis(torch.linspace(0, 1, len(p))).numpy()
+    fig = _figure(size)
+    ax = fig.add_subplot(1, 1, 1)
+    segments = np.stack([np.c_[u[:-1], v[:-1]], np.c_[u[1:], v[1:]]], axis=1)
+    ax.add_collection(LineCollection(segments, colors=colors[:-1], linewidths=2))
+    k = keyframes.numpy()
+    ax.scatter(u[k], v[k], c=colors[k], s=60, edgecolors="black", zorder=3)
+    for i in k:
+        ax.annotate(str(frame_numbers[i]), (u[i], v[i]), textcoords="offset points", xytext=(5, 5), fontsize=8)
+    ax.autoscale()
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.margins(0.1)
+    ax.set_xlabel("X (right)")
+    ax.set_ylabel("Z (forward)" if plane == "xz" else "Y")
+    ax.set_title("Camera trajectory (BEV)")
+    _colorbar(fig, ax, frame_numbers, shrink=0.8)
+    return _to_tensor(fig)
+
+
+def render_trajectory_3d(
+    positions: torch.Tensor, frame_numbers: Sequence[int], keyframes: torch.Tensor, size: tuple[int, int]
+) -> torch.Tensor:
+    """3D view of the camera path, up pointing up (the camera's -y).
+
+    Args and returns as :func:`render_bev` (without ``plane``).
+    """
+    p = positions.double().numpy()
+    x, y, z = p[:, 0], p[:, 2], -p[:, 1]
+    colors = viridis(torch.linspace(0, 1, len(p))).numpy()
+    fig = _figure(size)
+    ax = fig.add_subplot(1, 1, 1, projection="3d")
+    points = np.c_[x, y, z]
+    ax.add_collection3d(Line3DCollection(np.stack([points[:-1], points[1:]], axis=1), colors=colors[:-1], linewidths=2))
+    k = keyframes.numpy()
+    ax.scatter(x[k], y[k], z[k], c=colors[k], s=40, edgecolors="black", depthshade=False)
+    for i in k:
+        ax.text(x[i], y[i], z[i], str(frame_numbers[i]), fontsize=7)
+    lo, hi = points.min(0), points.max(0)
+    centre, half = (lo + hi) / 2, max(float((hi - lo).max()) / 2, 1e-3) * 1.1
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_zlim(centre[2] - half, centre[2] + half)
+    ax.set_xlabel("X (right)")
+    ax.set_ylabel("Z (forward)")
+    ax.set_zlabel("up")
+    ax.set_title("Camera trajectory (3D)")
+    _colorbar(fig, ax, frame_numbers, shrink=0.6, pad=0.1)
+    return _to_tensor(fig)
