@@ -11,7 +11,15 @@ from kornia.feature import match_smnn
 from kornia.geometry.epipolar import motion_from_essential_choose_solution
 from kornia.geometry.ransac import RANSAC
 
-__all__ = ["StepStatus", "RelativePose", "match_features", "relative_pose", "rotation_from_bearings", "Odometry"]
+__all__ = [
+    "StepStatus",
+    "RelativePose",
+    "match_features",
+    "relative_pose",
+    "rotation_from_bearings",
+    "rotation_ransac",
+    "Odometry",
+]
 
 
 class StepStatus(enum.IntEnum):
@@ -54,10 +62,42 @@ def match_features(desc1: torch.Tensor, desc2: torch.Tensor, ratio: float, max_h
 
 
 def rotation_from_bearings(b1: torch.Tensor, b2: torch.Tensor) -> torch.Tensor:
-    """Least-squares rotation with ``b2 ~ R b1`` (Kabsch) from unit bearings (P, 3); returns (3, 3)."""
-    u, _, vh = torch.linalg.svd(b2.T @ b1)
-    d = torch.sign(torch.linalg.det(u @ vh))
-    return u @ torch.diag(torch.stack([torch.ones_like(d), torch.ones_like(d), d])) @ vh
+    """Least-squares rotations with ``b2 ~ R b1`` (Kabsch) from unit bearings (..., P, 3) -> (..., 3, 3)."""
+    u, _, vh = torch.linalg.svd(b2.transpose(-1, -2) @ b1)
+    fix = torch.ones_like(u[..., 0, :])
+    fix[..., 2] = torch.sign(torch.linalg.det(u @ vh))
+    return (u * fix[..., None, :]) @ vh
+
+
+def _rotation_residual_px(rotation: torch.Tensor, b1: torch.Tensor, b2: torch.Tensor, focal: float) -> torch.Tensor:
+    """Angular misfit of ``b2 ~ R b1`` in pixels: rotation (..., 3, 3), bearings (P, 3) -> (..., P)."""
+    predicted = b1 @ rotation.transpose(-1, -2)
+    return torch.linalg.cross(predicted, b2.expand_as(predicted)).norm(dim=-1) * focal
+
+
+def rotation_ransac(
+    b1: torch.Tensor, b2: torch.Tensor, focal: float, threshold_px: float, hypotheses: int, generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Robust pure-rotation fit: batched two-point Kabsch hypotheses, then a refit on the inliers.
+
+    Args:
+        b1, b2: (P, 3) unit bearings of matched points, P >= 2.
+        focal: focal length in pixels, to express the threshold in pixels.
+        threshold_px: inlier threshold.
+        hypotheses: number of two-point samples scored at once.
+        generator: random source, for determinism.
+
+    Returns:
+        rotation (3, 3) and residuals (P,) in pixels.
+    """
+    samples = torch.randint(0, b1.shape[0], (hypotheses, 2), generator=generator)
+    candidates = rotation_from_bearings(b1[samples], b2[samples])
+    support = (_rotation_residual_px(candidates, b1, b2, focal) < threshold_px).sum(dim=1)
+    best = candidates[support.argmax()]
+    inliers = _rotation_residual_px(best, b1, b2, focal) < threshold_px
+    if int(inliers.sum()) >= 3:
+        best = rotation_from_bearings(b1[inliers], b2[inliers])
+    return best, _rotation_residual_px(best, b1, b2, focal)
 
 
 def _bearings(points: torch.Tensor, k_inv: torch.Tensor) -> torch.Tensor:
@@ -67,7 +107,12 @@ def _bearings(points: torch.Tensor, k_inv: torch.Tensor) -> torch.Tensor:
 
 
 def relative_pose(
-    points1: torch.Tensor, points2: torch.Tensor, intrinsics: torch.Tensor, conf: dict[str, Any], ransac: RANSAC
+    points1: torch.Tensor,
+    points2: torch.Tensor,
+    intrinsics: torch.Tensor,
+    conf: dict[str, Any],
+    ransac: RANSAC,
+    generator: torch.Generator,
 ) -> RelativePose:
     """Relative pose from matched pixels with parallax and inlier gates.
 
@@ -76,6 +121,7 @@ def relative_pose(
         intrinsics: (3, 3) camera matrix at the resolution of the points.
         conf: thresholds, see :attr:`Odometry.default_conf`.
         ransac: a Kornia ``RANSAC(model_type="essential")`` with its threshold in normalised units.
+        generator: random source of the rotation-only fit.
 
     Returns:
         The pose; HELD with identity when the gates fail (never NaN).
@@ -96,8 +142,9 @@ def relative_pose(
     # parallax gate: if a pure rotation explains the inliers to sub-pixel accuracy, the
     # translation direction of the essential matrix is noise
     b1, b2 = _bearings(x1[inliers], k_inv), _bearings(x2[inliers], k_inv)
-    rotation = rotation_from_bearings(b1, b2)
-    residual = torch.linalg.cross(b1 @ rotation.T, b2).norm(dim=1) * k[0, 0]
+    rotation, residual = rotation_ransac(
+        b1, b2, float(k[0, 0]), conf["ransac_threshold_px"], conf["rotation_hypotheses"], generator
+    )
     if residual.median() < conf["min_parallax_px"]:
         return RelativePose(rotation, zero, StepStatus.ROTATION, num, num_inliers)
     r, t, _, in_front = motion_from_essential_choose_solution(
@@ -129,6 +176,7 @@ class Odometry:
         "ransac_threshold_px": 1.0,
         "ransac_iterations": 8,
         "ransac_batch": 128,
+        "rotation_hypotheses": 64,
         "max_held": 2,
         "seed": 0,
     }
@@ -151,6 +199,7 @@ class Odometry:
         self.center = torch.zeros(3, dtype=torch.float64)
         self._reference: Optional[tuple[torch.Tensor, torch.Tensor]] = None
         self._held = 0
+        self._generator = torch.Generator().manual_seed(c["seed"])
 
     def update(self, keypoints: torch.Tensor, descriptors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, StepStatus]:
         if self._reference is None:
@@ -158,7 +207,7 @@ class Odometry:
             return self.rotation.clone(), self.center.clone(), StepStatus.FIRST
         ref_points, ref_desc = self._reference
         pairs = match_features(ref_desc, descriptors, self.conf["ratio"], self.conf["max_hamming"])
-        step = relative_pose(ref_points[pairs[:, 0]], keypoints[pairs[:, 1]], self.intrinsics, self.conf, self.ransac)
+        step = relative_pose(ref_points[pairs[:, 0]], keypoints[pairs[:, 1]], self.intrinsics, self.conf, self.ransac, self._generator)
         if step.status == StepStatus.HELD:
             self._held += 1
             if self._held > self.conf["max_held"]:

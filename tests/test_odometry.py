@@ -57,3 +57,93 @@ def test_motorcycle_stereo_pair(features):
     assert rotation_angle_deg(rotation) < 0.5
     assert angle_between_deg(center, torch.tensor([1.0, 0, 0], dtype=torch.float64)) < 3.0
     assert abs(float(center.norm()) - 1.0) < 1e-6  # unit-length step (scale="unit")
+
+
+synthetic = pytest.importorskip("seetrek_torch.synthetic")
+from seetrek_torch.intrinsics import default_intrinsics  # noqa: E402
+
+SIZE = (480, 640)
+
+
+def run_odometry(features, rotations, centers, size=SIZE):
+    k = default_intrinsics(*size)
+    frames = synthetic.render_room(rotations, centers, k.float(), size)
+    found = features(grey_frames(frames, size))
+    odometry = Odometry(k)
+    poses = [odometry.update(found["keypoints"][i][found["mask"][i]], found["descriptors"][i][found["mask"][i]])
+             for i in range(frames.shape[0])]
+    est_r = torch.stack([p[0] for p in poses])
+    est_c = torch.stack([p[1] for p in poses])
+    return est_r, est_c, [p[2] for p in poses]
+
+
+def step_errors(gt_r, gt_c, est_r, est_c):
+    """Per-step rotation error (deg) and translation-direction error (deg, where both moved)."""
+    gt_r, gt_c = gt_r.double(), gt_c.double()
+    rot, direction = [], []
+    for i in range(1, len(gt_r)):
+        rel_gt = gt_r[i - 1].T @ gt_r[i]
+        rel_est = est_r[i - 1].T @ est_r[i]
+        rot.append(rotation_angle_deg(rel_est.T @ rel_gt))
+        d_gt, d_est = gt_r[i - 1].T @ (gt_c[i] - gt_c[i - 1]), est_r[i - 1].T @ (est_c[i] - est_c[i - 1])
+        if d_est.norm() > 0:
+            direction.append(angle_between_deg(d_est, d_gt))
+    return torch.tensor(rot), torch.tensor(direction)
+
+
+def test_rendered_hand_held_sequence(features):
+    """Every 4th frame of a 30 fps hand-held walk: median errors < 1 deg (rotation), < 5 deg (direction)."""
+    rotations, centers = synthetic.smooth_path(900)
+    rotations, centers = rotations[:160:4], centers[:160:4]
+    est_r, est_c, status = run_odometry(features, rotations, centers)
+    assert torch.isfinite(est_c).all() and torch.isfinite(est_r).all()
+    assert sum(s == StepStatus.ESSENTIAL for s in status) >= 0.8 * (len(status) - 1)
+    rot, direction = step_errors(rotations, centers, est_r, est_c)
+    assert rot.median() < 1.0, rot
+    assert direction.median() < 5.0, direction
+
+
+def test_rendered_pair_sideways_and_forward(features):
+    base_r, base_c = synthetic.static_path(1, yaw_degrees=40.0, pitch_degrees=15.0)  # a corner: not one plane
+    for offset in ([0.15, 0.0, 0.0], [0.0, 0.0, 0.2], [0.1, -0.05, 0.1]):
+        centers = torch.cat([base_c, base_c + torch.tensor([offset])])
+        rotations = base_r.repeat(2, 1, 1)
+        est_r, est_c, status = run_odometry(features, rotations, centers)
+        assert status[1] == StepStatus.ESSENTIAL
+        assert rotation_angle_deg(est_r[1]) < 1.0
+        in_first_camera = base_r[0].double().T @ torch.tensor(offset, dtype=torch.float64)
+        assert angle_between_deg(est_c[1], in_first_camera) < 5.0
+
+
+def test_static_camera_gives_zero_translation_not_drift(features):
+    rotations, centers = synthetic.static_path(6)
+    est_r, est_c, status = run_odometry(features, rotations, centers, size=(240, 320))
+    assert torch.isfinite(est_c).all()
+    assert est_c.abs().max() == 0, "a static camera must not accumulate unit steps"
+    assert all(s == StepStatus.ROTATION for s in status[1:])
+    assert all(rotation_angle_deg(r) < 0.2 for r in est_r)
+
+
+def test_pure_rotation_is_flagged_and_rotation_recovered(features):
+    rotations, centers = synthetic.pan_path(10, sweep_degrees=18.0)
+    est_r, est_c, status = run_odometry(features, rotations, centers)
+    assert est_c.abs().max() == 0
+    assert all(s == StepStatus.ROTATION for s in status[1:])
+    rot, _ = step_errors(rotations, centers, est_r, est_c)
+    assert rot.max() < 0.5
+
+
+def test_blank_frames_hold_the_pose_and_recover(features):
+    rotations, centers = synthetic.smooth_path(900)
+    rotations, centers = rotations[:24:4], centers[:24:4]
+    k = default_intrinsics(*SIZE)
+    frames = synthetic.render_room(rotations, centers, k.float(), SIZE)
+    frames[2] = 0  # a black frame in the middle
+    found = features(grey_frames(frames, SIZE))
+    odometry = Odometry(k)
+    out = [odometry.update(found["keypoints"][i][found["mask"][i]], found["descriptors"][i][found["mask"][i]])
+           for i in range(len(frames))]
+    assert out[2][2] == StepStatus.HELD
+    assert torch.equal(out[2][1], out[1][1]), "the pose holds on a blank frame"
+    assert out[3][2] == StepStatus.ESSENTIAL, "the next frame matches the last good one"
+    assert all(torch.isfinite(o[1]).all() for o in out)
