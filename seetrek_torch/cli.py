@@ -10,11 +10,11 @@ from typing import Optional, Sequence
 
 import torch
 import torch.nn.functional as F
-from torchvision.io import write_png
 from torchvision.utils import make_grid
 
 from .config import SELECTION_METHODS, SeeTrekConfig
 from .errors import SeeTrekError
+from .png import write_png
 
 __all__ = ["main", "write_outputs", "contact_sheet"]
 
@@ -30,12 +30,12 @@ def write_outputs(result, out_dir: Path) -> None:
     """Keyframe PNGs, bev.png, trajectory_3d.png, prompt.txt, analysis.json and contact_sheet.png."""
     out_dir.mkdir(parents=True, exist_ok=True)
     for i, (frame, number) in enumerate(zip(result.keyframes, result.keyframe_indices.tolist())):
-        write_png(frame, str(out_dir / f"keyframe_{i:02d}_frame{number:06d}.png"))
-    write_png(result.bev, str(out_dir / "bev.png"))
-    write_png(result.trajectory_3d, str(out_dir / "trajectory_3d.png"))
+        write_png(frame, out_dir / f"keyframe_{i:02d}_frame{number:06d}.png")
+    write_png(result.bev, out_dir / "bev.png")
+    write_png(result.trajectory_3d, out_dir / "trajectory_3d.png")
     (out_dir / "prompt.txt").write_text(result.prompt + "\n", encoding="utf-8")
     (out_dir / "analysis.json").write_text(json.dumps(result.analysis.to_dict()), encoding="utf-8")
-    write_png(contact_sheet(result.images()), str(out_dir / "contact_sheet.png"))
+    write_png(contact_sheet(result.images()), out_dir / "contact_sheet.png")
 
 
 def _intrinsics(value: Optional[str]):

@@ -11,14 +11,17 @@ from .errors import ConfigError
 
 __all__ = ["load_preset", "available_presets"]
 
-_PACKAGE = "seetrek_torch._transforms"
 _PROMPT_KEYS = ("universal", "trajectory", "points", "point_format", "point_separator")
 _FRAMES_AS = ("images", "video")
 
 
+def _shipped():
+    return resources.files("seetrek_torch") / "_transforms"
+
+
 def available_presets() -> list[str]:
     """Names of the presets shipped with the package."""
-    return sorted(p.name[: -len(".json")] for p in resources.files(_PACKAGE).iterdir() if p.name.endswith(".json"))
+    return sorted(p.name[: -len(".json")] for p in _shipped().iterdir() if p.name.endswith(".json"))
 
 
 def _validate(preset: Any, origin: str) -> dict[str, Any]:
@@ -45,7 +48,7 @@ def load_preset(name_or_path: Union[str, Path]) -> dict[str, Any]:
             raise ConfigError(f"preset file {text_path!r} does not exist")
         text, origin = path.read_text(encoding="utf-8"), text_path
     else:
-        entry = resources.files(_PACKAGE) / f"{text_path}.json"
+        entry = _shipped() / f"{text_path}.json"
         if not entry.is_file():
             raise ConfigError(f"unknown preset {text_path!r}; shipped presets: {available_presets()}")
         text, origin = entry.read_text(encoding="utf-8"), text_path

@@ -7,10 +7,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
-from torchvision.io import decode_png, encode_png
 
 from .errors import InputError
 from .odometry import StepStatus
+from .png import decode_png, encode_png
 
 __all__ = ["VideoAnalysis", "SeeTrekResult", "ANALYSIS_VERSION"]
 
@@ -86,11 +86,11 @@ class VideoAnalysis:
 
 
 def _png(image: torch.Tensor) -> str:
-    return base64.b64encode(encode_png(image).numpy().tobytes()).decode("ascii")
+    return base64.b64encode(encode_png(image)).decode("ascii")
 
 
 def _unpng(text: str) -> torch.Tensor:
-    return decode_png(torch.frombuffer(bytearray(base64.b64decode(text)), dtype=torch.uint8))
+    return decode_png(base64.b64decode(text))
 
 
 @dataclass

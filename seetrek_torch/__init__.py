@@ -1,0 +1,22 @@
+"""seetrek_torch: See&Trek training-free spatial prompts for multimodal LLMs, on CPU with PyTorch and Kornia."""
+
+from .config import SeeTrekConfig
+from .errors import ConfigError, DetectorError, DetectorMissingError, InputError, SeeTrekError, VideoReadError
+from .module import SeeTrek, analyze_video
+from .results import SeeTrekResult, VideoAnalysis
+
+__all__ = [
+    "SeeTrek",
+    "SeeTrekConfig",
+    "SeeTrekResult",
+    "VideoAnalysis",
+    "analyze_video",
+    "SeeTrekError",
+    "InputError",
+    "VideoReadError",
+    "DetectorError",
+    "DetectorMissingError",
+    "ConfigError",
+]
+
+__version__ = "0.1.0"

@@ -1,0 +1,429 @@
+"""Video reading: a file or frame tensor as a stream of sampled frames, plus random access by index.
+
+``reader="auto"`` scans with PyAV, the faster streaming scan of ``examples/data/room.mp4`` (600 frames at
+640x480, every 4th frame, 2 cores: PyAV with threaded decoding 0.85 s, decord 1.12 s), and reads by index
+with decord, the reader of MLLM tooling, once a scan has confirmed that decord sees exactly the decoded
+frames; before that, or when decord cannot open the file (AV1), PyAV reads too. decord trusts the
+container's frame count and loops forever in native code on a frame past the real end (dmlc/decord#373),
+hence the check.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass, replace
+from typing import Iterator, Sequence
+
+import av
+import numpy as np
+import torch
+from torch import Tensor
+
+from .errors import InputError, VideoReadError
+
+__all__ = ["VideoInfo", "VideoSource", "open_video", "READERS"]
+
+READERS = ("auto", "decord", "pyav")
+
+
+@dataclass(frozen=True)
+class VideoInfo:
+    """What is known about a video.
+
+    Attributes:
+        fps: frames per second (30 for a tensor unless given).
+        num_frames: frame count; the container's claim until a full scan, the decoded count after it.
+        height: frame height in pixels.
+        width: frame width in pixels.
+        name: file name, or ``"tensor"``.
+    """
+
+    fps: float
+    num_frames: int
+    height: int
+    width: int
+    name: str
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """``(height, width)``."""
+        return self.height, self.width
+
+
+class VideoSource:
+    """Frames of one video; make one with :func:`open_video`. Usable as a context manager."""
+
+    def __init__(self, info: VideoInfo) -> None:
+        self._info = info
+
+    @property
+    def info(self) -> VideoInfo:
+        """The video's :class:`VideoInfo`."""
+        return self._info
+
+    def iter_sampled(self, interval: int, chunk_size: int = 8) -> Iterator[tuple[Tensor, Tensor]]:
+        """Stream every ``interval``-th frame (indices 0, interval, 2 interval, ...) in chunks.
+
+        Only one chunk is held at a time. A scan that runs to the end sets ``info.num_frames`` to the
+        number of frames actually decoded.
+
+        Args:
+            interval: the sampling step N, >= 1.
+            chunk_size: frames per yielded chunk, >= 1 (the last chunk may be shorter).
+
+        Yields:
+            ``(indices, frames)``: long ``(B,)`` source frame indices and uint8 ``(B, 3, H, W)`` RGB.
+        """
+        for value, label in ((interval, "interval"), (chunk_size, "chunk_size")):
+            if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+                raise InputError(f"{self._info.name}: {label} must be an int >= 1, got {value!r}")
+        indices, frames = [], []
+        for index, frame in self._scan(interval):
+            indices.append(index)
+            frames.append(frame)
+            if len(frames) == chunk_size:
+                yield torch.tensor(indices), torch.stack(frames)
+                indices, frames = [], []
+        if frames:
+            yield torch.tensor(indices), torch.stack(frames)
+
+    def read(self, indices: Sequence[int] | Tensor) -> Tensor:
+        """Frames by source index, at source resolution, in the order asked (repeats allowed).
+
+        Args:
+            indices: ``(K,)`` frame indices in ``[0, info.num_frames)``.
+
+        Returns:
+            uint8 ``(K, 3, H, W)`` RGB.
+        """
+        wanted = _index_list(indices, self._info)
+        unique = sorted(set(wanted))
+        found = self._read(unique) if unique else {}
+        missing = [index for index in unique if index not in found]
+        if missing:
+            raise InputError(f"{self._info.name}: frame(s) {missing[:5]} could not be decoded, though the "
+                             f"container claims {self._info.num_frames} frames")
+        if not wanted:
+            return torch.empty(0, 3, self._info.height, self._info.width, dtype=torch.uint8)
+        return torch.stack([found[index] for index in wanted])
+
+    def close(self) -> None:
+        """Release the decoder; reading again reopens it."""
+
+    def __enter__(self) -> "VideoSource":
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+    def _scan(self, interval: int) -> Iterator[tuple[int, Tensor]]:
+        """``(index, uint8 (3, H, W))`` of every ``interval``-th frame; updates the count at the end."""
+        raise NotImplementedError
+
+    def _read(self, indices: list[int]) -> dict[int, Tensor]:
+        """uint8 ``(3, H, W)`` of each sorted, unique index; an index that cannot be decoded is left out."""
+        raise NotImplementedError
+
+    def _set_count(self, num_frames: int) -> None:
+        self._info = replace(self._info, num_frames=num_frames)
+
+
+def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: float = 30.0) -> VideoSource:
+    """Open a video file or wrap a frame tensor.
+
+    Args:
+        video: a path, or a uint8 ``(T, 3, H, W)`` RGB tensor.
+        reader: ``"auto"`` (PyAV scans, decord reads once a scan verified its count), ``"decord"`` (which
+            trusts the container's frame count until a scan has measured it) or ``"pyav"``; ignored for a
+            tensor.
+        fps: frame rate of a tensor (files carry their own).
+
+    Raises:
+        InputError: a tensor of the wrong dtype or shape, or an unknown reader.
+        VideoReadError: a file that is missing, empty, a directory, unreadable, or holds no frames.
+    """
+    if reader not in READERS:
+        raise InputError(f"open_video: reader must be one of {READERS}, got {reader!r}")
+    if isinstance(video, Tensor):
+        return _TensorVideo(video, fps)
+    if not isinstance(video, (str, os.PathLike)):
+        raise InputError(f"open_video: expected a path or a uint8 (T, 3, H, W) tensor, got {type(video).__name__}")
+    path = os.fspath(video)
+    if not os.path.exists(path):
+        raise VideoReadError(f"{path}: no such file")
+    if os.path.isdir(path):
+        raise VideoReadError(f"{path}: is a directory, not a video file")
+    if os.path.getsize(path) == 0:
+        raise VideoReadError(f"{path}: the file is empty (0 bytes)")
+    return _DecordVideo(path) if reader == "decord" else _PyAVVideo(path, read_with_decord=reader == "auto")
+
+
+class _TensorVideo(VideoSource):
+    """Frames already in memory."""
+
+    def __init__(self, frames: Tensor, fps: float) -> None:
+        problem = None
+        if frames.dtype != torch.uint8:
+            problem = f"dtype must be uint8 (0-255), got {frames.dtype}"
+        elif frames.ndim == 3:
+            problem = f"got a (T, H, W) tensor {tuple(frames.shape)}, which looks grey; RGB (T, 3, H, W) is needed"
+        elif frames.ndim != 4:
+            problem = f"must have 4 dimensions (T, 3, H, W), got shape {tuple(frames.shape)}"
+        elif frames.shape[1] == 1:
+            problem = f"got 1 channel (grey) {tuple(frames.shape)}; RGB (T, 3, H, W) is needed"
+        elif frames.shape[1] == 4:
+            problem = f"got 4 channels (RGBA?) {tuple(frames.shape)}; RGB (T, 3, H, W) is needed"
+        elif frames.shape[1] != 3:
+            problem = f"must have 3 (RGB) channels in dimension 1, got shape {tuple(frames.shape)}"
+        elif 0 in frames.shape:
+            problem = f"holds no frames or no pixels, shape {tuple(frames.shape)}"
+        elif not fps > 0:
+            problem = f"fps must be > 0, got {fps}"
+        if problem:
+            raise InputError(f"video tensor: {problem}")
+        super().__init__(VideoInfo(float(fps), frames.shape[0], frames.shape[2], frames.shape[3], "tensor"))
+        self._frames = frames
+
+    def _scan(self, interval: int) -> Iterator[tuple[int, Tensor]]:
+        for index in range(0, self._frames.shape[0], interval):
+            yield index, self._frames[index]
+
+    def _read(self, indices: list[int]) -> dict[int, Tensor]:
+        return {index: self._frames[index] for index in indices}
+
+
+class _PyAVVideo(VideoSource):
+    """A file decoded with PyAV (FFmpeg), each scan or read on a freshly opened container."""
+
+    def __init__(self, path: str, read_with_decord: bool) -> None:
+        self._path = path
+        self._read_with_decord = read_with_decord
+        self._decord: _DecordVideo | None = None
+        # pts and keyframe flag of every frame, in presentation order; from a finished scan, or from
+        # demuxing on the first read when no scan came first.
+        self._timestamps: list[int] | None = None
+        self._keyframes: list[bool] | None = None
+        self._scanned = False
+        with self._open() as container:
+            stream = container.streams.video[0]
+            rate = stream.average_rate or stream.guessed_rate or stream.base_rate
+            if not rate:
+                raise VideoReadError(f"{path}: the video stream has no frame rate")
+            first = next(self._decode(container), None)
+            if first is None:
+                raise VideoReadError(f"{path}: no video frame could be decoded")
+            count = stream.frames or _count_from_duration(container, stream, float(rate))
+        name = os.path.basename(path)
+        super().__init__(VideoInfo(float(rate), count or self._demux_count(), first.height, first.width, name))
+
+    def _open(self) -> av.container.InputContainer:
+        """Open the file with threaded decoding of its first video stream."""
+        try:
+            container = av.open(self._path)
+        except (av.FFmpegError, UnicodeDecodeError) as error:
+            raise VideoReadError(f"{self._path}: cannot be read as a video ({error})") from error
+        if not container.streams.video:
+            container.close()
+            raise VideoReadError(f"{self._path}: the file has no video stream")
+        container.streams.video[0].thread_type = "AUTO"
+        return container
+
+    def _decode(self, container: av.container.InputContainer) -> Iterator[av.VideoFrame]:
+        """Decoded frames until the end, or until the first damaged packet of a truncated or corrupt file."""
+        try:
+            yield from container.decode(container.streams.video[0])
+        except av.FFmpegError as error:
+            warnings.warn(f"{self._path}: decoding stopped early ({error})", stacklevel=3)
+
+    def _rgb(self, frame: av.VideoFrame) -> Tensor:
+        """uint8 ``(3, H, W)``; a frame of another size (a mid-stream resolution change) is rescaled."""
+        array = frame.to_ndarray(format="rgb24", width=self._info.width, height=self._info.height)
+        return torch.from_numpy(array).permute(2, 0, 1)
+
+    def _demux_count(self) -> int:
+        """Frame count from the packets, for containers that state neither count nor duration."""
+        with self._open() as container:
+            return sum(1 for packet in container.demux(container.streams.video[0]) if packet.size)
+
+    def _scan(self, interval: int) -> Iterator[tuple[int, Tensor]]:
+        timestamps, keyframes = [], []
+        with self._open() as container:
+            for index, frame in enumerate(self._decode(container)):
+                timestamps.append(frame.pts)
+                keyframes.append(bool(frame.key_frame))
+                if index % interval == 0:
+                    yield index, self._rgb(frame)
+        self._timestamps, self._keyframes, self._scanned = timestamps, keyframes, True
+        self._set_count(len(timestamps))
+
+    def _read(self, indices: list[int]) -> dict[int, Tensor]:
+        decord = self._verified_decord()
+        if decord is not None:
+            return decord._read(indices)
+        if self._timestamps is None:
+            self._index_packets()
+        timestamps = self._timestamps
+        if None in timestamps or len(set(timestamps)) != len(timestamps):
+            return self._read_sequentially(indices)
+        position = {pts: index for index, pts in enumerate(timestamps)}
+        last_key, keyframe_before = 0, []
+        for index, is_key in enumerate(self._keyframes):
+            last_key = index if is_key else last_key
+            keyframe_before.append(last_key)
+        found: dict[int, Tensor] = {}
+        with self._open() as container:
+            stream = container.streams.video[0]
+            decoded, current = None, -1  # frame iterator and index of the frame it produced last
+            for target in indices:
+                if target >= len(timestamps):
+                    break
+                # Decoding on is cheaper than seeking unless a keyframe lies between here and the target.
+                if decoded is None or target <= current or keyframe_before[target] > current:
+                    # Seek to the keyframe's own pts: containers index keyframes by dts, and with B-frames a
+                    # frame's pts can pass the dts of the next keyframe, which would then skip the frame.
+                    container.seek(timestamps[keyframe_before[target]], backward=True, stream=stream)
+                    decoded, current = self._decode(container), -1
+                for frame in decoded:
+                    current = position.get(frame.pts, current)
+                    if current >= target:
+                        break
+                if current == target:
+                    found[target] = self._rgb(frame)
+        return found
+
+    def _read_sequentially(self, indices: list[int]) -> dict[int, Tensor]:
+        """Decode from the start up to the last index: for streams whose frames carry no usable pts."""
+        wanted, found = set(indices), {}
+        with self._open() as container:
+            for index, frame in enumerate(self._decode(container)):
+                if index in wanted:
+                    found[index] = self._rgb(frame)
+                if index >= indices[-1]:
+                    break
+        return found
+
+    def _index_packets(self) -> None:
+        """Frame timestamps and keyframe flags from the packets, without decoding."""
+        with self._open() as container:
+            packets = [(packet.pts, bool(packet.is_keyframe)) for packet in container.demux(container.streams.video[0])
+                       if packet.size and not packet.is_discard]
+        if all(pts is not None for pts, _ in packets):
+            packets.sort()  # decode order to presentation order
+        self._timestamps = [pts for pts, _ in packets]
+        self._keyframes = [is_key for _, is_key in packets]
+
+    def _verified_decord(self) -> "_DecordVideo | None":
+        """decord for reading, once a scan has shown it counts exactly the decoded frames; else None."""
+        if not (self._read_with_decord and self._scanned):
+            return None
+        if self._decord is None:
+            try:
+                decord = _DecordVideo(self._path)
+            except VideoReadError:
+                self._read_with_decord = False  # e.g. AV1, which decord's FFmpeg cannot decode
+                return None
+            if decord.info.num_frames != self._info.num_frames or decord.info.size != self._info.size:
+                self._read_with_decord = False
+                return None
+            self._decord = decord
+        return self._decord
+
+    def close(self) -> None:
+        if self._decord is not None:
+            self._decord.close()
+            self._decord = None
+
+
+class _DecordVideo(VideoSource):
+    """A file decoded with decord."""
+
+    def __init__(self, path: str) -> None:
+        try:
+            import decord
+        except ImportError as error:
+            raise VideoReadError(f"{path}: reader='decord' needs the decord package ({error})") from error
+        self._path = path
+        self._library = decord
+        self._reader = None
+        reader = self._open()
+        try:
+            first = reader.next().asnumpy()
+        except (StopIteration, decord.DECORDError) as error:
+            raise VideoReadError(f"{path}: no video frame could be decoded") from error
+        fps = reader.get_avg_fps()
+        super().__init__(VideoInfo(float(fps), len(reader), first.shape[0], first.shape[1], os.path.basename(path)))
+
+    def _open(self):
+        """The decord VideoReader, opened on first use."""
+        if self._reader is None:
+            try:
+                self._reader = self._library.VideoReader(self._path, ctx=self._library.cpu(0))
+            except (RuntimeError, self._library.DECORDError) as error:
+                raise VideoReadError(f"{self._path}: cannot be read by decord ({_first_line(error)})") from error
+        return self._reader
+
+    def _scan(self, interval: int) -> Iterator[tuple[int, Tensor]]:
+        reader = self._open()
+        reader.seek(0)
+        count = 0
+        # next() on every frame, not get_batch: get_batch can loop forever on indices that do not exist.
+        for index in range(self._info.num_frames):
+            try:
+                frame = reader.next()
+            except StopIteration:
+                break
+            except self._library.DECORDError as error:
+                warnings.warn(f"{self._path}: decoding stopped early ({_first_line(error)})", stacklevel=3)
+                break
+            count = index + 1
+            if index % interval == 0:
+                yield index, torch.from_numpy(frame.asnumpy()).permute(2, 0, 1)
+        self._set_count(count)
+
+    def _read(self, indices: list[int]) -> dict[int, Tensor]:
+        reader = self._open()
+        found = {}
+        for index in indices:
+            try:
+                found[index] = torch.from_numpy(reader[index].asnumpy()).permute(2, 0, 1)
+            except self._library.DECORDError:
+                break
+        return found
+
+    def close(self) -> None:
+        self._reader = None
+
+
+def _count_from_duration(container: av.container.InputContainer, stream: av.video.VideoStream, fps: float) -> int:
+    """Frame count estimated from the stated duration (0 if none), for containers like MKV that state no count."""
+    if stream.duration is not None and stream.time_base is not None:
+        seconds = float(stream.duration * stream.time_base)
+    elif container.duration is not None:
+        seconds = container.duration / av.time_base
+    else:
+        return 0
+    return max(round(seconds * fps), 0)
+
+
+def _index_list(indices: Sequence[int] | Tensor, info: VideoInfo) -> list[int]:
+    """Validated frame indices as a list of ints."""
+    if isinstance(indices, Tensor):
+        if indices.ndim != 1 or indices.dtype.is_floating_point or indices.dtype == torch.bool:
+            raise InputError(f"{info.name}: indices must be a 1-D integer tensor, got {indices.dtype} "
+                             f"of shape {tuple(indices.shape)}")
+        wanted = indices.tolist()
+    else:
+        wanted = list(indices)
+        if not all(isinstance(index, (int, np.integer)) and not isinstance(index, bool) for index in wanted):
+            raise InputError(f"{info.name}: indices must be integers, got {wanted[:5]}")
+        wanted = [int(index) for index in wanted]
+    bad = [index for index in wanted if not 0 <= index < info.num_frames]
+    if bad:
+        raise InputError(f"{info.name}: frame index {bad[0]} is out of range [0, {info.num_frames})")
+    return wanted
+
+
+def _first_line(error: Exception) -> str:
+    """The first line of an error message (decord's carry a stack trace)."""
+    return str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__

@@ -1,0 +1,38 @@
+"""Shared fixtures: the built detector and short rendered videos written to real files."""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from seetrek_torch.detector_build import build_detector
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "examples" / "data" / "room.mp4"
+
+
+@pytest.fixture(scope="session")
+def built_detector() -> Path:
+    """The default ONNX detector (a no-op when `make` has already built it)."""
+    return build_detector()
+
+
+@pytest.fixture(scope="session")
+def walk_video(tmp_path_factory) -> Path:
+    """A 3-second hand-held walk through the rendered room, 320x240 at 30 fps, as an mp4 file."""
+    from seetrek_torch.intrinsics import default_intrinsics
+    from seetrek_torch.synthetic import render_room, smooth_path, write_video
+
+    rotations, centers = smooth_path(900)
+    size = (240, 320)
+    frames = render_room(rotations[:90], centers[:90], default_intrinsics(*size).float(), size)
+    path = tmp_path_factory.mktemp("videos") / "walk.mp4"
+    write_video(frames, path, fps=30)
+    return path
+
+
+@pytest.fixture(scope="session")
+def corrupt_video(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("videos") / "corrupt.mp4"
+    path.write_bytes(torch.randint(0, 256, (4096,), generator=torch.Generator().manual_seed(0), dtype=torch.uint8).numpy().tobytes())
+    return path

@@ -1,0 +1,29 @@
+"""The seetrek command line on real files."""
+
+import subprocess
+import sys
+
+from seetrek_torch.cli import main
+
+
+def test_cli_writes_outputs_and_reports_bad_files(built_detector, walk_video, corrupt_video, tmp_path, capsys):
+    out = tmp_path / "out"
+    code = main([str(corrupt_video), str(walk_video), "--out", str(out), "--keyframes", "4", "--question", "Where?"])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "corrupt.mp4" in err and "error" in err
+    produced = sorted(p.name for p in (out / "walk").iterdir())
+    assert len([p for p in produced if p.startswith("keyframe_")]) == 4
+    for name in ("bev.png", "trajectory_3d.png", "prompt.txt", "analysis.json", "contact_sheet.png"):
+        assert name in produced
+    assert (out / "walk" / "prompt.txt").read_text().rstrip().endswith("Where?")
+
+
+def test_cli_console_script_fails_on_corrupt_file(built_detector, corrupt_video, tmp_path):
+    run = subprocess.run(
+        [sys.executable, "-m", "seetrek_torch.cli", str(corrupt_video), "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert run.returncode != 0
+    lines = [line for line in run.stderr.splitlines() if "corrupt.mp4" in line]
+    assert lines and "Traceback" not in run.stderr

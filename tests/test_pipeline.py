@@ -1,0 +1,111 @@
+"""End to end: the SeeTrek module on the sample video, tensor input, fallbacks and bad input."""
+
+import json
+import math
+
+import pytest
+import torch
+
+from conftest import SAMPLE
+from seetrek_torch import InputError, SeeTrek, SeeTrekResult, VideoAnalysis, VideoReadError, analyze_video
+from seetrek_torch.colors import trajectory_colors
+from seetrek_torch.drawing import marker_geometry
+from seetrek_torch.selection import select_keyframes, valid_mask
+from seetrek_torch.synthetic import read_tum_trajectory
+
+INTRINSICS = json.loads((SAMPLE.parent / "room_intrinsics.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def sample_result(built_detector):
+    return SeeTrek(intrinsics=INTRINSICS)(SAMPLE, question="Where is the cat?")
+
+
+def test_sample_video_end_to_end(sample_result):
+    r = sample_result
+    a = r.analysis
+    assert a.num_frames == 600 and a.size == (480, 640) and math.isclose(a.fps, 30.0)
+    assert torch.equal(a.frame_indices, torch.arange(0, 600, 4))
+    assert r.keyframes.shape == (8, 3, 480, 640) and r.keyframes.dtype == torch.uint8
+    assert r.bev.shape == (3, 480, 640) and r.trajectory_3d.shape == (3, 480, 640)
+    k = r.keyframe_indices.tolist()
+    assert len(set(k)) == 8 and k == sorted(k)
+    assert torch.isfinite(a.positions).all() and torch.isfinite(a.rotations).all()
+    assert a.step_ok.float().mean() > 0.9
+    # the detector sees the posters: a person, the cat
+    seen = set().union(*a.class_sets)
+    assert {"person", "cat"} <= seen
+    # the keyframes are exactly Balanced-TopK over the valid frames
+    expected = select_keyframes(a.class_sets, 8, "balanced", valid_mask(a.frame_indices, a.fps, None, a.step_ok))
+    assert torch.equal(a.frame_indices[expected], r.keyframe_indices)
+    # markers carry the colour of the keyframe's place on the trajectory
+    cx, cy, radius = marker_geometry(480, 640)
+    colours = (trajectory_colors(expected, len(a)) * 255).round().to(torch.uint8)
+    for frame, colour in zip(r.keyframes, colours):
+        patch = frame[:, cy, cx - radius + 3]  # inside the disc, left of the digits
+        assert torch.equal(patch, colour)
+    assert r.prompt.endswith("\nWhere is the cat?")
+    assert f"Frame {k[0]}: (" in r.prompt and len(r.images()) == 10
+
+
+def test_sample_trajectory_follows_ground_truth_turn(sample_result):
+    """The walk is one loop: the estimated heading turns a full circle like the ground truth."""
+    a = sample_result.analysis
+    _, gt_rotations, _ = read_tum_trajectory(SAMPLE.parent / "room_groundtruth.txt")
+    gt = gt_rotations[a.frame_indices].double()
+    est = a.rotations.double()
+    # relative rotation of each sampled frame to the first: estimate vs ground truth
+    errors = []
+    for i in range(len(a)):
+        rel_gt = gt[0].T @ gt[i]
+        cos = (torch.trace(est[i].T @ rel_gt) - 1) / 2
+        errors.append(math.degrees(math.acos(max(-1.0, min(1.0, float(cos))))))
+    assert max(errors) < 10.0, max(errors)
+
+
+def test_analysis_round_trip_and_encode_with_bounds(sample_result):
+    seetrek = SeeTrek(intrinsics=INTRINSICS)
+    a = VideoAnalysis.from_dict(json.loads(json.dumps(sample_result.analysis.to_dict())))
+    r = seetrek.encode(SAMPLE, a, question="q", bounds=(5.0, 15.0))
+    assert ((r.keyframe_indices >= 150) & (r.keyframe_indices <= 450)).all()
+    restored = SeeTrekResult.from_dict(json.loads(json.dumps(r.to_dict())))
+    assert torch.equal(restored.keyframes, r.keyframes)
+
+
+def test_tensor_video_and_k_larger_than_frames(built_detector, walk_video):
+    from seetrek_torch.video import open_video
+
+    with open_video(walk_video) as source:
+        frames = source.read(list(range(source.info.num_frames)))
+    analysis = analyze_video(frames, interval=4)
+    assert len(analysis) == math.ceil(frames.shape[0] / 4)
+    assert analysis.intrinsics[0, 0] == pytest.approx(160 / math.tan(math.radians(30)))
+    with pytest.warns(UserWarning, match="falling back to uniform"):
+        r = SeeTrek(keyframes=40).encode(frames, analysis)
+    assert r.keyframes.shape[0] == len(analysis)
+
+
+def test_bad_inputs_raise_clear_errors(built_detector, tmp_path, corrupt_video):
+    seetrek = SeeTrek()
+    with pytest.raises(VideoReadError, match="missing.mp4"):
+        seetrek(tmp_path / "missing.mp4")
+    with pytest.raises(VideoReadError, match="corrupt.mp4"):
+        seetrek(corrupt_video)
+    with pytest.raises(InputError, match="(?i)grey|channel"):
+        seetrek(torch.zeros(4, 1, 32, 32, dtype=torch.uint8))
+    with pytest.raises(InputError, match="(?i)rgba|channel"):
+        seetrek(torch.zeros(4, 4, 32, 32, dtype=torch.uint8))
+    with pytest.raises(InputError, match="(?i)uint8|dtype|float"):
+        seetrek(torch.zeros(4, 3, 32, 32))
+    with pytest.raises(InputError, match="focal"):
+        SeeTrek(intrinsics=(0.0, 100.0, 16.0, 16.0)).analyze(torch.zeros(4, 3, 32, 32, dtype=torch.uint8))
+
+
+def test_blank_video_never_gives_nan(built_detector):
+    analysis = analyze_video(torch.zeros(24, 3, 64, 96, dtype=torch.uint8))
+    assert torch.isfinite(analysis.positions).all()
+    assert analysis.positions.abs().max() == 0
+    assert not analysis.step_ok[1:].any()
+    with pytest.warns(UserWarning):
+        r = SeeTrek(keyframes=3).encode(torch.zeros(24, 3, 64, 96, dtype=torch.uint8), analysis)
+    assert r.keyframes.shape[0] == 3 and torch.isfinite(r.points).all()

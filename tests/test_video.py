@@ -1,0 +1,183 @@
+"""Tests of video reading: sampling, random access, frame counts, backends and bad inputs."""
+
+import math
+import warnings
+
+import av
+import numpy as np
+import pytest
+import torch
+
+from seetrek_torch.errors import InputError, VideoReadError
+from seetrek_torch.synthetic import render_room, smooth_path, write_video
+from seetrek_torch.video import VideoSource, open_video
+
+NUM_FRAMES, HEIGHT, WIDTH = 40, 120, 160
+READERS = ("auto", "pyav", "decord")
+
+
+@pytest.fixture(scope="module")
+def frames() -> torch.Tensor:
+    """40 distinct views: one lap around the room, 9 degrees of turn per frame."""
+    focal = 0.5 * WIDTH / math.tan(math.radians(30.0))
+    intrinsics = torch.tensor([[focal, 0.0, WIDTH / 2], [0.0, focal, HEIGHT / 2], [0.0, 0.0, 1.0]])
+    rotations, centers = smooth_path(NUM_FRAMES)
+    return render_room(rotations, centers, intrinsics, (HEIGHT, WIDTH))
+
+
+@pytest.fixture(scope="module")
+def clip(frames, tmp_path_factory):
+    path = tmp_path_factory.mktemp("video") / "clip.mp4"
+    write_video(frames, path, crf=12, options={"g": "10"})
+    return path
+
+
+def scan(source: VideoSource, interval: int, chunk_size: int = 8):
+    chunks = list(source.iter_sampled(interval, chunk_size))
+    assert all(len(indices) == len(batch) <= chunk_size for indices, batch in chunks)
+    return torch.cat([indices for indices, _ in chunks]), torch.cat([batch for _, batch in chunks])
+
+
+def assert_same_views(decoded: torch.Tensor, rendered: torch.Tensor, indices: torch.Tensor):
+    """Each decoded frame is close to its rendered frame and clearly farther from every other one."""
+    distances = (decoded.float()[:, None] - rendered.float()[None]).abs().mean((2, 3, 4))  # (K, T)
+    assert torch.equal(distances.argmin(1), indices)
+    assert distances[torch.arange(len(indices)), indices].max() < 6
+
+
+@pytest.mark.parametrize("reader", READERS)
+@pytest.mark.parametrize("interval", [4, 3])
+def test_sampled_indices_and_content(clip, frames, reader, interval):
+    with open_video(clip, reader=reader) as source:
+        assert source.info.num_frames == NUM_FRAMES
+        assert source.info.size == (HEIGHT, WIDTH) and source.info.fps == 30.0
+        assert source.info.name == "clip.mp4"
+        indices, decoded = scan(source, interval, chunk_size=3)
+    assert torch.equal(indices, torch.arange(0, NUM_FRAMES, interval))
+    assert decoded.dtype == torch.uint8 and decoded.shape == (len(indices), 3, HEIGHT, WIDTH)
+    assert_same_views(decoded, frames, indices)
+
+
+@pytest.mark.parametrize("reader", READERS)
+def test_read_by_index_equals_scanned_frames(clip, reader):
+    with open_video(clip, reader=reader) as source:
+        before = source.read([37, 5, 20, 5])  # before any scan
+        indices, decoded = scan(source, 5)
+        after = source.read(torch.tensor([35, 5, 20, 0]))
+        by_index = dict(zip(indices.tolist(), decoded))
+    assert torch.equal(after, torch.stack([by_index[i] for i in (35, 5, 20, 0)]))
+    assert torch.equal(before[1:3], after[1:3]) and torch.equal(before[1], before[3])
+    assert before.shape == (4, 3, HEIGHT, WIDTH)
+
+
+def test_auto_reads_with_decord_only_after_a_scan(clip):
+    with open_video(clip) as source:
+        source.read([3])
+        assert source._decord is None
+        scan(source, 4)
+        source.read([3])
+        assert source._decord is not None
+
+
+def test_read_rejects_bad_indices(clip):
+    with open_video(clip) as source:
+        for bad in ([NUM_FRAMES], [-1], torch.tensor([1.0]), ["3"]):
+            with pytest.raises(InputError, match="clip.mp4"):
+                source.read(bad)
+        assert source.read([]).shape == (0, 3, HEIGHT, WIDTH)
+        with pytest.raises(InputError, match="interval"):
+            next(source.iter_sampled(0))
+
+
+def test_tensor_input(frames):
+    source = open_video(frames, fps=10)
+    assert (source.info.num_frames, source.info.fps, source.info.name) == (NUM_FRAMES, 10.0, "tensor")
+    indices, sampled = scan(source, 4)
+    assert torch.equal(indices, torch.arange(0, NUM_FRAMES, 4))
+    assert torch.equal(sampled, frames[::4])
+    assert torch.equal(source.read([7, 2]), frames[[7, 2]])
+
+
+@pytest.mark.parametrize("shape, dtype, message", [
+    ((4, 1, 8, 8), torch.uint8, "grey"),
+    ((4, 8, 8), torch.uint8, "grey"),
+    ((4, 4, 8, 8), torch.uint8, "RGBA"),
+    ((4, 3, 8, 8), torch.float32, "uint8"),
+    ((2, 4, 3, 8, 8), torch.uint8, "4 dimensions"),
+    ((0, 3, 8, 8), torch.uint8, "no frames"),
+])
+def test_bad_tensors(shape, dtype, message):
+    with pytest.raises(InputError, match=message):
+        open_video(torch.zeros(shape, dtype=dtype))
+
+
+def test_bad_paths(tmp_path):
+    empty = tmp_path / "empty.mp4"
+    empty.write_bytes(b"")
+    noise = tmp_path / "noise.mp4"
+    noise.write_bytes(torch.randint(0, 256, (20000,), generator=torch.Generator().manual_seed(0),
+                                    dtype=torch.uint8).numpy().tobytes())
+    cases = [(tmp_path / "missing.mp4", "no such file"), (tmp_path, "directory"), (empty, "empty"),
+             (noise, "cannot be read")]
+    for path, message in cases:
+        for reader in READERS:
+            with pytest.raises(VideoReadError, match=message) as caught:
+                open_video(path, reader=reader)
+            assert str(path) in str(caught.value)
+    with pytest.raises(InputError, match="reader"):
+        open_video(empty, reader="opencv")
+
+
+def test_files_without_frames(tmp_path):
+    no_frames = tmp_path / "no_frames.mkv"
+    with av.open(str(no_frames), "w") as container:
+        stream = container.add_stream("libx264", rate=30)
+        stream.width, stream.height, stream.pix_fmt = 64, 64, "yuv420p"
+        container.start_encoding()
+    audio = tmp_path / "audio.m4a"
+    with av.open(str(audio), "w") as container:
+        stream = container.add_stream("aac", rate=16000)
+        samples = av.AudioFrame.from_ndarray(np.zeros((1, 1024), dtype=np.float32), format="fltp", layout="mono")
+        samples.sample_rate = 16000
+        for packet in [*stream.encode(samples), *stream.encode(None)]:
+            container.mux(packet)
+    for path in (no_frames, audio):
+        for reader in READERS:
+            with pytest.raises(VideoReadError, match=str(path)):
+                open_video(path, reader=reader)
+    with pytest.raises(VideoReadError, match="no video stream"):
+        open_video(audio)
+
+
+def test_av1_falls_back_to_pyav(frames, tmp_path):
+    path = tmp_path / "clip_av1.mkv"
+    write_video(frames, path, codec="libsvtav1", crf=20)
+    with pytest.raises(VideoReadError, match="decord"):  # decord 0.6 bundles no AV1 decoder
+        open_video(path, reader="decord")
+    with open_video(path) as source:
+        indices, decoded = scan(source, 4)
+        assert source.info.num_frames == NUM_FRAMES
+        assert_same_views(decoded, frames, indices)
+        assert torch.equal(source.read([8, 36]), decoded[[2, 9]])
+        assert source._decord is None
+
+
+def test_truncated_file_reports_the_decoded_count(frames, tmp_path):
+    full = tmp_path / "full.mkv"
+    write_video(torch.cat([frames, frames.flip(0)]), full, crf=30)
+    data = full.read_bytes()
+    truncated = tmp_path / "truncated.mkv"
+    truncated.write_bytes(data[:len(data) // 2])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the decoder may warn about the cut-off packet
+        with open_video(truncated) as source:
+            claimed = source.info.num_frames
+            with pytest.raises(InputError, match="could not be decoded"):
+                source.read([claimed - 1])  # the container claims it, the file does not hold it
+            indices, _ = scan(source, 4)
+            decoded = source.info.num_frames
+            assert claimed == 2 * NUM_FRAMES and 0 < decoded < claimed
+            assert indices[-1] <= decoded - 1 < indices[-1] + 4
+            with pytest.raises(InputError, match="out of range"):
+                source.read([decoded])
+            assert source.read([decoded - 1]).shape == (1, 3, HEIGHT, WIDTH)
