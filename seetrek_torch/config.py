@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Optional
 
 from .errors import ConfigError
 
@@ -26,6 +26,7 @@ class SeeTrekConfig:
         detector_size: long side of the detector input in pixels.
         confidence: detection score threshold.
         iou: NMS IoU threshold (only for heads that need NMS).
+        detector_threads: onnxruntime intra-op threads; None lets onnxruntime use every core.
         intrinsics: camera matrix as a 3x3 nested list or ``(fx, fy, cx, cy)`` at source resolution;
             ``None`` assumes ``fov_degrees`` of horizontal field of view.
         fov_degrees: assumed horizontal field of view when ``intrinsics`` is None. 60 degrees is
@@ -48,6 +49,7 @@ class SeeTrekConfig:
     detector_size: int = 640
     confidence: float = 0.25
     iou: float = 0.7
+    detector_threads: Optional[int] = None
     intrinsics: Any = None
     fov_degrees: float = 60.0
     odometry_width: int = 640

@@ -41,7 +41,9 @@ class SeeTrek(torch.nn.Module):
         c = self.config
         self.preset = load_preset(c.preset)
         self.features = BinaryFeatures(max_keypoints=c.max_features)
-        self.detector = Detector(c.detector, size=c.detector_size, confidence=c.confidence, iou=c.iou)
+        self.detector = Detector(
+            c.detector, size=c.detector_size, confidence=c.confidence, iou=c.iou, threads=c.detector_threads
+        )
 
     @contextmanager
     def _opened(self, video: Any) -> Iterator[VideoSource]:
