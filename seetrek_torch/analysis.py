@@ -15,7 +15,7 @@ from .intrinsics import parse_intrinsics, scale_intrinsics
 from .odometry import Odometry
 from .results import VideoAnalysis
 
-__all__ = ["odometry_size", "grey_frames", "analyze_source"]
+__all__ = ["odometry_size", "grey_frames", "CameraTracker", "track_camera", "analyze_source"]
 
 
 def odometry_size(height: int, width: int, max_width: int) -> tuple[int, int]:
@@ -34,6 +34,65 @@ def grey_frames(frames: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     return grey
 
 
+class CameraTracker:
+    """Camera poses of a stream of sampled-frame chunks: grey frames -> features -> odometry.
+
+    Args:
+        config: the settings (intrinsics, fov_degrees, odometry_width, max_features, scale).
+        height, width: source frame size.
+        features: a shared feature extractor, or None to make one.
+    """
+
+    def __init__(self, config: SeeTrekConfig, height: int, width: int, features: Optional[BinaryFeatures] = None):
+        self.intrinsics = parse_intrinsics(config.intrinsics, height, width, config.fov_degrees)
+        self.size = odometry_size(height, width, config.odometry_width)
+        self.features = features if features is not None else BinaryFeatures(max_keypoints=config.max_features)
+        scaled = scale_intrinsics(self.intrinsics, self.size[1] / width, self.size[0] / height)
+        self.odometry = Odometry(scaled, scale=config.scale)
+        self.rotations: list[torch.Tensor] = []
+        self.centers: list[torch.Tensor] = []
+        self.status: list[int] = []
+
+    def update(self, frames: torch.Tensor) -> None:
+        """Track a chunk of consecutive sampled frames, uint8 RGB (B, 3, H, W)."""
+        found = self.features(grey_frames(frames, self.size))
+        for b in range(frames.shape[0]):
+            keep = found["mask"][b]
+            rotation, center, step = self.odometry.update(found["keypoints"][b][keep], found["descriptors"][b][keep])
+            self.rotations.append(rotation)
+            self.centers.append(center)
+            self.status.append(int(step))
+
+    def poses(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """rotations (M, 3, 3) float32 camera-to-world, centres (M, 3) float32, status (M,) int8."""
+        return (
+            torch.stack(self.rotations).float(),
+            torch.stack(self.centers).float(),
+            torch.tensor(self.status, dtype=torch.int8),
+        )
+
+
+def _scan(source, config: SeeTrekConfig, stages, progress) -> torch.Tensor:
+    """Feed every chunk of sampled frames to each stage; returns the (M,) sampled frame numbers."""
+    indices = []
+    with torch.inference_mode(), (progress if progress is not None else nullcontext()):
+        for chunk_indices, frames in source.iter_sampled(config.interval, config.chunk_size):
+            for stage in stages:
+                stage(frames)
+            indices.append(chunk_indices)
+            if progress is not None:
+                progress.update(int(frames.shape[0]) * config.interval)
+    if not indices:
+        raise VideoReadError(f"{source.info.name}: no frames could be decoded")
+    return torch.cat(indices).long()
+
+
+def track_camera(source, config: SeeTrekConfig) -> tuple[torch.Tensor, CameraTracker]:
+    """Odometry alone over every ``config.interval``-th frame: (M,) frame numbers and the tracker."""
+    tracker = CameraTracker(config, source.info.height, source.info.width)
+    return _scan(source, config, [tracker.update], None), tracker
+
+
 def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeatures, progress=None) -> VideoAnalysis:
     """Detect classes and track the camera over every ``config.interval``-th frame of ``source``.
 
@@ -45,33 +104,18 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
         progress: optional tqdm-like bar, advanced by source frames.
     """
     info = source.info
-    intrinsics = parse_intrinsics(config.intrinsics, info.height, info.width, config.fov_degrees)
-    size = odometry_size(info.height, info.width, config.odometry_width)
-    odometry = Odometry(scale_intrinsics(intrinsics, size[1] / info.width, size[0] / info.height))
-    indices, rotations, centers, status, class_sets = [], [], [], [], []
-    with torch.inference_mode(), (progress if progress is not None else nullcontext()):
-        for chunk_indices, frames in source.iter_sampled(config.interval, config.chunk_size):
-            class_sets.extend(detector.class_sets(frames))
-            found = features(grey_frames(frames, size))
-            for b in range(frames.shape[0]):
-                keep = found["mask"][b]
-                rotation, center, step = odometry.update(found["keypoints"][b][keep], found["descriptors"][b][keep])
-                rotations.append(rotation)
-                centers.append(center)
-                status.append(int(step))
-            indices.append(chunk_indices)
-            if progress is not None:
-                progress.update(int(frames.shape[0]) * config.interval)
-    if not indices:
-        raise VideoReadError(f"{info.name}: no frames could be decoded")
+    tracker = CameraTracker(config, info.height, info.width, features)
+    class_sets: list[frozenset] = []
+    indices = _scan(source, config, [lambda frames: class_sets.extend(detector.class_sets(frames)), tracker.update], progress)
+    rotations, centers, status = tracker.poses()
     return VideoAnalysis(
-        frame_indices=torch.cat(indices).long(),
-        positions=torch.stack(centers).float(),
-        rotations=torch.stack(rotations).float(),
-        step_status=torch.tensor(status, dtype=torch.int8),
+        frame_indices=indices,
+        positions=centers,
+        rotations=rotations,
+        step_status=status,
         class_sets=class_sets,
         fps=float(info.fps),
         num_frames=int(source.info.num_frames),
         size=(int(info.height), int(info.width)),
-        intrinsics=intrinsics,
+        intrinsics=tracker.intrinsics,
     )

@@ -33,7 +33,9 @@ class SeeTrekConfig:
             typical of the phone and RGB-D cameras behind ScanNet and ARKitScenes.
         odometry_width: frames wider than this are downscaled once for odometry.
         max_features: keypoints per frame for odometry.
-        scale: ``"unit"`` gives every odometry step unit length, as in the paper.
+        scale: ``"relative"`` scales each odometry step so that triangulated points keep their depth
+            from one keyframe pair to the next (the path's shape reflects how far the camera moved);
+            ``"unit"`` gives every translated step unit length, as in the paper.
         bev_plane: ``"xz"`` projects onto the ground plane of the first camera (top-down);
             ``"xy"`` reproduces the paper's literal X-Y plot.
         reader: ``"auto"``, ``"decord"`` or ``"pyav"``.
@@ -54,7 +56,7 @@ class SeeTrekConfig:
     fov_degrees: float = 60.0
     odometry_width: int = 640
     max_features: int = 1000
-    scale: str = "unit"
+    scale: str = "relative"
     bev_plane: str = "xz"
     reader: str = "auto"
     chunk_size: int = 8
@@ -73,7 +75,7 @@ class SeeTrekConfig:
             (0.0 < self.fov_degrees < 180.0, "fov_degrees must lie in (0, 180)"),
             (self.odometry_width >= 64, "odometry_width must be >= 64"),
             (self.max_features >= 16, "max_features must be >= 16"),
-            (self.scale in ("unit",), "scale must be 'unit'"),
+            (self.scale in ("relative", "unit"), "scale must be 'relative' or 'unit'"),
             (self.bev_plane in ("xz", "xy"), "bev_plane must be 'xz' or 'xy'"),
             (self.reader in ("auto", "decord", "pyav"), "reader must be 'auto', 'decord' or 'pyav'"),
             (self.chunk_size >= 1, "chunk_size must be >= 1"),
