@@ -19,6 +19,8 @@ __all__ = [
     "pose_from_essential",
     "triangulate_depths",
     "refine_pose",
+    "refine_pnp",
+    "sampson_inliers",
 ]
 
 
@@ -250,3 +252,57 @@ def refine_pose(
             break
         r, t = new_r, new_t
     return r, t
+
+
+def _reprojection(rotation: torch.Tensor, translation: torch.Tensor, points: torch.Tensor, n2: torch.Tensor):
+    """Residuals (P, 2) of ``pi(R X + t) - x2`` and the camera-frame points (P, 3)."""
+    p = points @ rotation.T + translation
+    return p[:, :2] / p[:, 2:].clamp(min=1e-9) - n2, p
+
+
+def refine_pnp(
+    rotation: torch.Tensor, translation: torch.Tensor, points: torch.Tensor, n2: torch.Tensor, iterations: int = 8
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gauss-Newton pose from known 3D points: minimises the robust reprojection error.
+
+    Args:
+        rotation: (3, 3), translation: (3,): the initial ``X2 = R X + t``.
+        points: (P, 3) points in camera 1; n2: (P, 2) their normalised observations in camera 2.
+
+    Returns:
+        rotation (3, 3), translation (3,) and the final residual norms (P,) in normalised units.
+    """
+    r, t = rotation.double(), translation.double()
+    x, n2 = points.double(), n2.double()
+    for _ in range(iterations):
+        residual, p = _reprojection(r, t, x, n2)
+        z = p[:, 2].clamp(min=1e-9)
+        # d pi / d p, (P, 2, 3); a left rotation increment moves p by -[R X]_x w
+        d_pi = torch.zeros(p.shape[0], 2, 3, dtype=torch.float64)
+        d_pi[:, 0, 0] = d_pi[:, 1, 1] = 1 / z
+        d_pi[:, :, 2] = -p[:, :2] / z[:, None] ** 2
+        jacobian = torch.cat([d_pi @ -_skew(p - t), d_pi], dim=2).reshape(-1, 6)
+        norms = residual.norm(dim=1)
+        scale = norms.median().clamp(min=1e-9) * 2
+        w = (1 / (1 + (norms / scale) ** 2)).repeat_interleave(2)
+        flat = residual.reshape(-1)
+        jw = jacobian * w[:, None]
+        delta = torch.linalg.lstsq(jw.T @ jacobian + 1e-12 * torch.eye(6, dtype=torch.float64), -(jw.T @ flat)).solution
+        if not torch.isfinite(delta).all():
+            break
+        new_r, new_t = _so3_exp(delta[:3]) @ r, t + delta[3:]
+        new_residual, _ = _reprojection(new_r, new_t, x, n2)
+        if (new_residual.reshape(-1).square() * w).sum() >= (flat.square() * w).sum():
+            break
+        r, t = new_r, new_t
+    return r, t, _reprojection(r, t, x, n2)[0].norm(dim=1)
+
+
+def sampson_inliers(
+    rotation: torch.Tensor, translation: torch.Tensor, n1: torch.Tensor, n2: torch.Tensor, threshold: float
+) -> torch.Tensor:
+    """(P,) bool: correspondences within ``threshold`` (normalised units) of the pose's epipolar geometry."""
+    h1 = torch.cat([n1.double(), torch.ones_like(n1[:, :1], dtype=torch.float64)], 1)
+    h2 = torch.cat([n2.double(), torch.ones_like(n2[:, :1], dtype=torch.float64)], 1)
+    direction = translation.double() / translation.double().norm().clamp(min=1e-15)
+    return _sampson(rotation.double(), direction, h1, h2).abs() <= threshold

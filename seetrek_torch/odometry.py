@@ -9,7 +9,15 @@ from typing import Any, Optional
 import torch
 from kornia.feature import match_smnn
 
-from .epipolar import essential_ransac, pose_from_essential, refine_pose, rotation_ransac, triangulate_depths
+from .epipolar import (
+    essential_ransac,
+    pose_from_essential,
+    refine_pnp,
+    refine_pose,
+    rotation_ransac,
+    sampson_inliers,
+    triangulate_depths,
+)
 
 __all__ = ["StepStatus", "match_features", "Odometry", "SCALES"]
 
@@ -19,7 +27,7 @@ SCALES = ("relative", "unit")
 class StepStatus(enum.IntEnum):
     """How the pose of a sampled frame was obtained."""
 
-    ESSENTIAL = 0  # rotation and translation from the essential matrix against the keyframe
+    TRACKED = 0  # full pose: essential matrix, or the keyframe's 3D points (PnP), against the keyframe
     ROTATION = 1  # too little parallax against the keyframe: rotation only, the centre holds
     HELD = 2  # too few matches or inliers (blank frame, cut, blur): the whole pose holds
     FIRST = 3  # the first frame defines the world
@@ -58,13 +66,19 @@ class Odometry:
     """Chains the poses of a stream of frames into camera-to-world poses.
 
     The world is the first frame's camera (x right, y down, z forward). Each frame is matched against
-    the current keyframe. If a pure rotation explains the matches (median misfit below
-    ``min_parallax_px``) only the rotation is taken and the keyframe stays, so that parallax can build
-    up; otherwise the essential matrix gives the motion and the frame becomes the keyframe.
+    the current keyframe:
 
-    With ``scale="relative"`` each translation is scaled so that points triangulated against the
-    previous keyframe keep their depth (the trajectory's shape reflects how far the camera moved);
-    ``scale="unit"`` gives every translated step unit length, as in the paper.
+    - if the keyframe has points of known depth, the pose comes from them (robust Gauss-Newton PnP,
+      started from the last pose and from no motion, the better kept); they fix the scale and
+      resolve the rotation/translation ambiguity of near-planar views;
+    - else, if a pure rotation explains the matches (median misfit below ``min_parallax_px``), only
+      the rotation is taken and the centre holds, so a static camera or a pan does not drift;
+    - else the essential matrix (5-point RANSAC, cheirality) gives the motion, at the length of the
+      last step (``scale="relative"``) or unit length (``scale="unit"``, the paper's choice).
+
+    A frame becomes the keyframe once its parallax reaches ``keyframe_parallax_px`` or its matches
+    drop below ``rekey_fraction`` of the keyframe's; its pose is then polished on the Sampson error
+    and its points triangulated.
 
     ``update(keypoints (N, 2), descriptors (N, D))`` returns the frame's rotation (3, 3) camera-to-world,
     camera centre (3,) and :class:`StepStatus`; never NaN.
@@ -77,6 +91,7 @@ class Odometry:
         "min_matches": 30,
         "min_inliers": 20,
         "min_parallax_px": 1.0,
+        "keyframe_parallax_px": 4.0,
         "rekey_fraction": 0.5,
         "ransac_threshold_px": 0.5,
         "ransac_batch": 16,
@@ -84,7 +99,10 @@ class Odometry:
         "rotation_hypotheses": 32,
         "refine_iterations": 5,
         "min_triangulation_deg": 0.5,
-        "min_scale_points": 8,
+        "min_pnp_points": 20,
+        "pnp_iterations": 8,
+        "pnp_threshold_px": 1.5,
+        "pnp_min_inlier_ratio": 0.5,
         "max_held": 2,
         "seed": 0,
     }
@@ -103,7 +121,8 @@ class Odometry:
         self._keyframe: Optional[_Keyframe] = None
         self._rotation = torch.eye(3, dtype=torch.float64)
         self._center = torch.zeros(3, dtype=torch.float64)
-        self._step_length = 1.0
+        self._step_length = 1.0  # length of the last two-view step, for the next one without depths
+        self._relative = (torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64))
         self._held = 0
 
     def _bearings(self, points: torch.Tensor) -> torch.Tensor:
@@ -114,6 +133,7 @@ class Odometry:
         if depths is None:
             depths = torch.full((keypoints.shape[0],), float("nan"), dtype=torch.float64)
         self._keyframe = _Keyframe(keypoints, descriptors, self._rotation, self._center, depths)
+        self._relative = (torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64))
 
     def _result(self, status: StepStatus) -> tuple[torch.Tensor, torch.Tensor, StepStatus]:
         return self._rotation.clone(), self._center.clone(), status
@@ -136,26 +156,84 @@ class Odometry:
         if pairs.shape[0] < c["min_matches"]:
             return self._hold(keypoints, descriptors)
         self._held = 0
+        kf.matches = kf.matches or pairs.shape[0]
         b1, b2 = self._bearings(kf.keypoints[pairs[:, 0]]), self._bearings(keypoints[pairs[:, 1]])
-        rotation, residual = rotation_ransac(b1, b2, self._focal, c["ransac_threshold_px"], c["rotation_hypotheses"], self._generator)
-        if residual.median() < c["min_parallax_px"]:
-            return self._rotation_step(rotation, pairs.shape[0], keypoints, descriptors)
+        rotation, residual = rotation_ransac(
+            b1, b2, self._focal, c["ransac_threshold_px"], c["rotation_hypotheses"], self._generator
+        )
+        parallax = float(residual.median())
+        rekey = parallax >= c["keyframe_parallax_px"] or pairs.shape[0] < c["rekey_fraction"] * kf.matches
+        known = kf.depths[pairs[:, 0]]
+        if c["scale"] == "relative" and int(torch.isfinite(known).sum()) >= c["min_pnp_points"]:
+            tracked = self._pnp_step(pairs, b1, b2, known, rekey, keypoints, descriptors)
+            if tracked is not None:
+                return tracked
+        if parallax < c["min_parallax_px"]:
+            return self._rotation_step(rotation, rekey, keypoints, descriptors)
         return self._essential_step(pairs, b1, b2, keypoints, descriptors)
 
-    def _rotation_step(self, rotation, num_matches, keypoints, descriptors):
+    def _set_pose(self, rotation: torch.Tensor, translation: torch.Tensor) -> None:
+        """Pose from the motion relative to the keyframe, ``X_new = R X_kf + t``."""
         kf = self._keyframe
-        kf.matches = kf.matches or num_matches
         self._rotation = kf.rotation @ rotation.T
-        self._center = kf.center.clone()
-        if num_matches < self.conf["rekey_fraction"] * kf.matches:
+        self._center = kf.center - self._rotation @ translation
+
+    def _rotation_step(self, rotation, rekey, keypoints, descriptors):
+        self._set_pose(rotation, torch.zeros(3, dtype=torch.float64))
+        if rekey:
             # the view is leaving the keyframe (a pan): move the keyframe, depths are lost
             self._new_keyframe(keypoints, descriptors)
         return self._result(StepStatus.ROTATION)
 
+    def _rekey(self, rotation, translation, pairs, b1, b2, n1, n2, keypoints, descriptors):
+        """Make the current frame the keyframe, with depths triangulated against the old one."""
+        c = self.conf
+        length = translation.norm()
+        # the two-view polish of the whole pose, free of the old depths' noise
+        rotation, direction = refine_pose(rotation, translation / length, n1, n2, c["refine_iterations"])
+        translation = direction * length
+        self._set_pose(rotation, translation)
+        _, z2 = triangulate_depths(b1, b2, rotation, translation, c["min_triangulation_deg"])
+        depths = torch.full((keypoints.shape[0],), float("nan"), dtype=torch.float64)
+        depths[pairs[:, 1]] = z2
+        self._new_keyframe(keypoints, descriptors, depths)
+        return self._result(StepStatus.TRACKED)
+
+    def _pnp_step(self, pairs, b1, b2, known, rekey, keypoints, descriptors):
+        """Pose from the keyframe's points of known depth; None when they do not explain the view."""
+        c = self.conf
+        have = torch.isfinite(known)
+        points = b1[have] * (known[have] / b1[have, 2])[:, None]
+        n2 = b2[:, :2] / b2[:, 2:]
+        best = None
+        starts = [self._relative, (torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64))]
+        for start_r, start_t in starts:
+            r, t, error = refine_pnp(start_r, start_t, points, n2[have], c["pnp_iterations"])
+            inliers = int((error * self._focal < c["pnp_threshold_px"]).sum())
+            if torch.isfinite(t).all() and (best is None or inliers > best[2]):
+                best = (r, t, inliers)
+        if best is None or best[2] < max(c["min_pnp_points"], c["pnp_min_inlier_ratio"] * int(have.sum())):
+            return None
+        rotation, translation = best[0], best[1]
+        self._relative = (rotation, translation)
+        if not rekey:
+            self._set_pose(rotation, translation)
+            return self._result(StepStatus.TRACKED)
+        n1 = b1[:, :2] / b1[:, 2:]
+        threshold = c["ransac_threshold_px"] / self._focal
+        fit = sampson_inliers(rotation, translation, n1, n2, threshold)
+        if int(fit.sum()) < c["min_inliers"] or translation.norm() == 0:
+            self._set_pose(rotation, translation)
+            return self._result(StepStatus.TRACKED)
+        return self._rekey(rotation, translation, pairs[fit], b1[fit], b2[fit], n1[fit], n2[fit], keypoints, descriptors)
+
     def _essential_step(self, pairs, b1, b2, keypoints, descriptors):
+        """Two-view pose when the keyframe has no known depths (start, after a pan or a cut)."""
         c, kf = self.conf, self._keyframe
         n1, n2 = b1[:, :2] / b1[:, 2:], b2[:, :2] / b2[:, 2:]
-        fit = essential_ransac(n1, n2, c["ransac_threshold_px"] / self._focal, self._generator, c["ransac_batch"], c["ransac_rounds"])
+        fit = essential_ransac(
+            n1, n2, c["ransac_threshold_px"] / self._focal, self._generator, c["ransac_batch"], c["ransac_rounds"]
+        )
         if fit is None or int(fit.inliers.sum()) < c["min_inliers"]:
             return self._hold(keypoints, descriptors)
         inliers = fit.inliers
@@ -163,24 +241,8 @@ class Odometry:
         rotation, direction, in_front = pose_from_essential(fit.matrix, self.intrinsics, x1, x2)
         if in_front < c["min_inliers"] // 2 or not (torch.isfinite(rotation).all() and torch.isfinite(direction).all()):
             return self._hold(keypoints, descriptors)
-        rotation, direction = refine_pose(rotation, direction, n1[inliers], n2[inliers], c["refine_iterations"])
-        z1, z2 = triangulate_depths(b1[inliers], b2[inliers], rotation, direction, c["min_triangulation_deg"])
-        length = self._scale(kf.depths[pairs[inliers, 0]], z1)
-        world_from_new = kf.rotation @ rotation.T
-        self._rotation = world_from_new
-        self._center = kf.center - world_from_new @ (direction * length)
-        depths = torch.full((keypoints.shape[0],), float("nan"), dtype=torch.float64)
-        depths[pairs[inliers, 1]] = z2 * length
-        self._new_keyframe(keypoints, descriptors, depths)
-        return self._result(StepStatus.ESSENTIAL)
-
-    def _scale(self, known_depths: torch.Tensor, unit_depths: torch.Tensor) -> float:
-        """Length of this step: the median ratio of known keyframe depths to this pair's unit-baseline ones."""
-        if self.conf["scale"] == "unit":
-            return 1.0
-        ratio = known_depths / unit_depths
-        ratio = ratio[torch.isfinite(ratio)]
-        if ratio.numel() >= self.conf["min_scale_points"]:
-            self._step_length = float(ratio.median())
-        # too few shared points (first step, after a pan or a cut): keep the last step's length
-        return self._step_length
+        length = 1.0 if c["scale"] == "unit" else self._step_length
+        return self._rekey(
+            rotation, direction * length, pairs[inliers], b1[inliers], b2[inliers], n1[inliers], n2[inliers],
+            keypoints, descriptors,
+        )

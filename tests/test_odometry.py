@@ -53,7 +53,7 @@ def test_motorcycle_stereo_pair(features):
     right_points = out["keypoints"][1].clone()
     right_points[:, 0] -= 31.086  # the right camera's principal point is 31.086 px further right
     rotation, center, status = odometry.update(right_points, out["descriptors"][1])
-    assert status == StepStatus.ESSENTIAL
+    assert status == StepStatus.TRACKED
     assert rotation_angle_deg(rotation) < 0.5
     assert angle_between_deg(center, torch.tensor([1.0, 0, 0], dtype=torch.float64)) < 3.0
     assert abs(float(center.norm()) - 1.0) < 1e-6  # unit-length step (scale="unit")
@@ -97,7 +97,7 @@ def test_rendered_hand_held_sequence(features):
     rotations, centers = rotations[:160:4], centers[:160:4]
     est_r, est_c, status = run_odometry(features, rotations, centers)
     assert torch.isfinite(est_c).all() and torch.isfinite(est_r).all()
-    assert sum(s == StepStatus.ESSENTIAL for s in status) >= 0.8 * (len(status) - 1)
+    assert sum(s == StepStatus.TRACKED for s in status) >= 0.8 * (len(status) - 1)
     rot, direction = step_errors(rotations, centers, est_r, est_c)
     assert rot.median() < 1.0, rot
     assert direction.median() < 5.0, direction
@@ -109,7 +109,7 @@ def test_rendered_pair_sideways_and_forward(features):
         centers = torch.cat([base_c, base_c + torch.tensor([offset])])
         rotations = base_r.repeat(2, 1, 1)
         est_r, est_c, status = run_odometry(features, rotations, centers)
-        assert status[1] == StepStatus.ESSENTIAL
+        assert status[1] == StepStatus.TRACKED
         assert rotation_angle_deg(est_r[1]) < 1.0
         in_first_camera = base_r[0].double().T @ torch.tensor(offset, dtype=torch.float64)
         assert angle_between_deg(est_c[1], in_first_camera) < 5.0
@@ -145,5 +145,5 @@ def test_blank_frames_hold_the_pose_and_recover(features):
            for i in range(len(frames))]
     assert out[2][2] == StepStatus.HELD
     assert torch.equal(out[2][1], out[1][1]), "the pose holds on a blank frame"
-    assert out[3][2] == StepStatus.ESSENTIAL, "the next frame matches the last good one"
+    assert out[3][2] == StepStatus.TRACKED, "the next frame matches the last good one"
     assert all(torch.isfinite(o[1]).all() for o in out)

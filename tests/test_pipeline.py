@@ -48,19 +48,24 @@ def test_sample_video_end_to_end(sample_result):
     assert f"Frame {k[0]}: (" in r.prompt and len(r.images()) == 10
 
 
-def test_sample_trajectory_follows_ground_truth_turn(sample_result):
-    """The walk is one loop: the estimated heading turns a full circle like the ground truth."""
+def test_sample_trajectory_matches_ground_truth_steps(sample_result):
+    """Per sampled step against the ground truth: rotation median < 0.3 deg, p90 < 1 deg; translation
+    direction median < 5 deg (true intrinsics, compressed video)."""
     a = sample_result.analysis
-    _, gt_rotations, _ = read_tum_trajectory(SAMPLE.parent / "room_groundtruth.txt")
-    gt = gt_rotations[a.frame_indices].double()
-    est = a.rotations.double()
-    # relative rotation of each sampled frame to the first: estimate vs ground truth
-    errors = []
-    for i in range(len(a)):
-        rel_gt = gt[0].T @ gt[i]
-        cos = (torch.trace(est[i].T @ rel_gt) - 1) / 2
-        errors.append(math.degrees(math.acos(max(-1.0, min(1.0, float(cos))))))
-    assert max(errors) < 10.0, max(errors)
+    _, gt_rotations, gt_centers = read_tum_trajectory(SAMPLE.parent / "room_groundtruth.txt")
+    gt_r, gt_c = gt_rotations[a.frame_indices].double(), gt_centers[a.frame_indices].double()
+    est_r, est_c = a.rotations.double(), a.positions.double()
+    rotation, direction = [], []
+    for i in range(1, len(a)):
+        rel = (est_r[i - 1].T @ est_r[i]).T @ (gt_r[i - 1].T @ gt_r[i])
+        rotation.append(math.degrees(math.acos(max(-1.0, min(1.0, (float(torch.trace(rel)) - 1) / 2)))))
+        d_est, d_gt = est_r[i - 1].T @ (est_c[i] - est_c[i - 1]), gt_r[i - 1].T @ (gt_c[i] - gt_c[i - 1])
+        if d_est.norm() > 0:
+            cos = float(d_est @ d_gt / (d_est.norm() * d_gt.norm()))
+            direction.append(math.degrees(math.acos(max(-1.0, min(1.0, cos)))))
+    rotation, direction = torch.tensor(rotation), torch.tensor(direction)
+    assert rotation.median() < 0.3 and rotation.quantile(0.9) < 1.0, rotation
+    assert len(direction) > 0.8 * len(rotation) and direction.median() < 5.0, direction
 
 
 def test_analysis_round_trip_and_encode_with_bounds(sample_result):
