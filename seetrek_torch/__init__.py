@@ -1,12 +1,23 @@
 """seetrek_torch: See&Trek training-free spatial prompts for multimodal LLMs, on CPU with PyTorch and Kornia."""
 
+from .collate import SeeTrekCollator
 from .config import SeeTrekConfig
-from .errors import ConfigError, DetectorError, DetectorMissingError, InputError, SeeTrekError, VideoReadError
+from .errors import (
+    ConfigError,
+    DetectorError,
+    DetectorMissingError,
+    InputError,
+    ItemError,
+    MissingDependencyError,
+    SeeTrekError,
+    VideoReadError,
+)
 from .module import SeeTrek, analyze_video
 from .results import SeeTrekResult, VideoAnalysis
 
 __all__ = [
     "SeeTrek",
+    "SeeTrekCollator",
     "SeeTrekConfig",
     "SeeTrekResult",
     "VideoAnalysis",
@@ -17,6 +28,8 @@ __all__ = [
     "DetectorError",
     "DetectorMissingError",
     "ConfigError",
+    "ItemError",
+    "MissingDependencyError",
 ]
 
 __version__ = "0.1.0"

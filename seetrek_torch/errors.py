@@ -7,6 +7,8 @@ __all__ = [
     "DetectorError",
     "DetectorMissingError",
     "ConfigError",
+    "ItemError",
+    "MissingDependencyError",
 ]
 
 
@@ -32,3 +34,22 @@ class DetectorMissingError(DetectorError):
 
 class ConfigError(SeeTrekError, ValueError):
     """A configuration value or preset file is invalid."""
+
+
+class ItemError(SeeTrekError):
+    """A dataset item could not be encoded; the message names the item, ``__cause__`` is the original error.
+
+    Attributes:
+        index: position of the item in the batch handed to the collator.
+        name: the item's ``id``, else its video file name (``"tensor"`` for frames).
+
+    Re-raised from a DataLoader worker it keeps only its message (PyTorch rebuilds it from the text).
+    """
+
+    def __init__(self, message: str, index: int | None = None, name: str | None = None) -> None:
+        super().__init__(message)
+        self.index, self.name = index, name
+
+
+class MissingDependencyError(SeeTrekError, ImportError):
+    """An optional dependency (transformers for ``seetrek_torch.hf``) is not installed."""

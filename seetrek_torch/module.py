@@ -17,6 +17,7 @@ from .features import BinaryFeatures
 from .plots import render_bev, render_trajectory_3d
 from .presets import load_preset
 from .prompt import build_prompt, normalized_points
+from .resize import fit_long_side
 from .results import SeeTrekResult, VideoAnalysis
 from .selection import select_keyframes, valid_mask
 from .video import VideoSource, open_video
@@ -83,8 +84,8 @@ class SeeTrek(torch.nn.Module):
                 )
             frames = source.read(frame_numbers.tolist())
         colors = trajectory_colors(chosen, len(analysis))
-        keyframes = draw_markers(frames, frame_numbers.tolist(), colors)
-        size = tuple(keyframes.shape[-2:])
+        keyframes = draw_markers(fit_long_side(frames, self.preset.get("frame_size")), frame_numbers.tolist(), colors)
+        size = tuple(self.preset.get("plot_size") or keyframes.shape[-2:])
         all_numbers = analysis.frame_indices.tolist()
         points = normalized_points(analysis.positions, chosen)
         return SeeTrekResult(

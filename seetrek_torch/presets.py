@@ -1,4 +1,16 @@
-"""Per-model-family presets (the top-level ``transforms/`` folder), loaded by name or path."""
+"""Per-model-family presets (the top-level ``transforms/`` folder), loaded by name or path.
+
+A preset is a JSON object:
+
+- ``prompt`` (required): the sentences of the paper's listing and the point format.
+- ``frames_as``: ``"images"`` (K image blocks) or ``"video"`` (one video block of K frames).
+- ``frame_size``: long side in pixels that larger keyframes are downscaled to before the markers are
+  drawn, or ``null`` to keep the source resolution.
+- ``plot_size``: ``[height, width]`` of the BEV and 3D images, or ``null`` for the keyframes' size.
+- ``selection``: defaults for :func:`config_from_preset`: ``interval``, ``keyframes``, ``method``.
+- ``processor_kwargs``: keyword arguments for the transformers processor call (see ``seetrek_torch.hf``).
+- ``name``, ``description``: free text.
+"""
 
 from __future__ import annotations
 
@@ -7,12 +19,16 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Union
 
+from .config import SeeTrekConfig
 from .errors import ConfigError
 
-__all__ = ["load_preset", "available_presets"]
+__all__ = ["load_preset", "available_presets", "config_from_preset"]
 
 _PROMPT_KEYS = ("universal", "trajectory", "points", "point_format", "point_separator")
 _FRAMES_AS = ("images", "video")
+_KEYS = ("name", "description", "prompt", "frames_as", "frame_size", "plot_size", "selection", "processor_kwargs")
+# preset selection key -> SeeTrekConfig field
+_SELECTION = {"interval": "interval", "keyframes": "keyframes", "method": "selection"}
 
 
 def _shipped():
@@ -24,9 +40,16 @@ def available_presets() -> list[str]:
     return sorted(p.name[: -len(".json")] for p in _shipped().iterdir() if p.name.endswith(".json"))
 
 
+def _is_size(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 16
+
+
 def _validate(preset: Any, origin: str) -> dict[str, Any]:
     if not isinstance(preset, dict):
         raise ConfigError(f"preset {origin}: top level must be a JSON object")
+    unknown = sorted(set(preset) - set(_KEYS))
+    if unknown:
+        raise ConfigError(f"preset {origin}: unknown key(s) {unknown}; known: {list(_KEYS)}")
     prompt = preset.get("prompt")
     if not isinstance(prompt, dict) or any(not isinstance(prompt.get(k), str) for k in _PROMPT_KEYS):
         raise ConfigError(f"preset {origin}: 'prompt' must be an object with string keys {list(_PROMPT_KEYS)}")
@@ -36,6 +59,22 @@ def _validate(preset: Any, origin: str) -> dict[str, Any]:
         raise ConfigError(f"preset {origin}: point_format may use only {{frame}}, {{x}}, {{y}}, {{z}}: {exc}") from exc
     if preset.get("frames_as", "images") not in _FRAMES_AS:
         raise ConfigError(f"preset {origin}: frames_as must be one of {_FRAMES_AS}")
+    frame_size = preset.get("frame_size")
+    if frame_size is not None and not _is_size(frame_size):
+        raise ConfigError(f"preset {origin}: frame_size must be null or an int >= 16, got {frame_size!r}")
+    plot_size = preset.get("plot_size")
+    if plot_size is not None and not (isinstance(plot_size, list) and len(plot_size) == 2
+                                      and all(_is_size(s) for s in plot_size)):
+        raise ConfigError(f"preset {origin}: plot_size must be null or [height, width] of ints >= 16, got {plot_size!r}")
+    selection = preset.get("selection", {})
+    if not isinstance(selection, dict) or set(selection) - set(_SELECTION):
+        raise ConfigError(f"preset {origin}: selection must be an object with keys among {list(_SELECTION)}")
+    try:
+        SeeTrekConfig(**{_SELECTION[k]: v for k, v in selection.items()})
+    except (ConfigError, TypeError) as exc:
+        raise ConfigError(f"preset {origin}: invalid selection {selection}: {exc}") from exc
+    if not isinstance(preset.get("processor_kwargs", {}), dict):
+        raise ConfigError(f"preset {origin}: processor_kwargs must be a JSON object")
     return preset
 
 
@@ -57,3 +96,10 @@ def load_preset(name_or_path: Union[str, Path]) -> dict[str, Any]:
     except json.JSONDecodeError as exc:
         raise ConfigError(f"preset {origin}: invalid JSON: {exc}") from exc
     return _validate(preset, origin)
+
+
+def config_from_preset(name_or_path: Union[str, Path], **overrides: Any) -> SeeTrekConfig:
+    """A SeeTrekConfig using the preset, with its ``selection`` defaults, then ``overrides`` applied."""
+    selection = load_preset(name_or_path).get("selection", {})
+    defaults = {_SELECTION[k]: v for k, v in selection.items()}
+    return SeeTrekConfig(preset=str(name_or_path)).replace(**{**defaults, **overrides})

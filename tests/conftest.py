@@ -36,3 +36,27 @@ def corrupt_video(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("videos") / "corrupt.mp4"
     path.write_bytes(torch.randint(0, 256, (4096,), generator=torch.Generator().manual_seed(0), dtype=torch.uint8).numpy().tobytes())
     return path
+
+
+@pytest.fixture(scope="session")
+def short_videos(tmp_path_factory) -> list[Path]:
+    """Two 1.6-second walks through two parts of the rendered room, 160x120 at 30 fps, as mp4 files."""
+    from seetrek_torch.intrinsics import default_intrinsics
+    from seetrek_torch.synthetic import render_room, smooth_path, write_video
+
+    rotations, centers = smooth_path(900)
+    size = (120, 160)
+    folder = tmp_path_factory.mktemp("short_videos")
+    paths = []
+    for start in (300, 600):
+        frames = render_room(rotations[start:start + 48], centers[start:start + 48], default_intrinsics(*size).float(), size)
+        paths.append(folder / f"walk_{start}.mp4")
+        write_video(frames, paths[-1], fps=30)
+    return paths
+
+
+@pytest.fixture(scope="session")
+def analysis_cache_dir(tmp_path_factory) -> Path:
+    """One analysis cache for the whole session, so each test video is analysed once."""
+    return tmp_path_factory.mktemp("analysis_cache")
+
