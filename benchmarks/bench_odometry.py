@@ -263,7 +263,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     smoke = f"{', '.join(SMOKE_SEQUENCES)} at {SMOKE_FRAMES} frames, {SMOKE_SIZE[1]}x{SMOKE_SIZE[0]}"
     parser.add_argument("--smoke", action="store_true", help=f"CI mode: {smoke}")
     parser.add_argument("--no-reference", action="store_true", help="skip the authors' OpenCV pipeline")
-    parser.add_argument("--methods", help=f"comma-separated subset of {','.join(METHODS)}")
+    parser.add_argument("--methods", help="comma-separated subset of " + ",".join(METHODS).replace("%", "%%"))
     parser.add_argument("--threads", type=int,
                         help="torch and OpenCV threads (default: theirs, every core); 1 keeps timings stable on a "
                              "busy machine, where spinning thread pools lose most of their time")

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import nullcontext
 from typing import Optional
 
@@ -13,6 +16,7 @@ from .errors import VideoReadError
 from .features import BinaryFeatures
 from .intrinsics import parse_intrinsics, scale_intrinsics
 from .odometry import Odometry
+from .pipeline import prefetch, torch_threads
 from .results import VideoAnalysis
 
 __all__ = ["odometry_size", "grey_frames", "CameraTracker", "track_camera", "analyze_source"]
@@ -72,29 +76,37 @@ class CameraTracker:
         )
 
 
-def _scan(source, config: SeeTrekConfig, stages, progress) -> torch.Tensor:
-    """Feed every chunk of sampled frames to each stage; returns the (M,) sampled frame numbers."""
-    indices = []
-    with torch.inference_mode(), (progress if progress is not None else nullcontext()):
-        for chunk_indices, frames in source.iter_sampled(config.interval, config.chunk_size):
-            for stage in stages:
-                stage(frames)
-            indices.append(chunk_indices)
-            if progress is not None:
-                progress.update(int(frames.shape[0]) * config.interval)
-    if not indices:
-        raise VideoReadError(f"{source.info.name}: no frames could be decoded")
-    return torch.cat(indices).long()
+def _sampled_chunks(source, config: SeeTrekConfig, progress):
+    """Every ``config.interval``-th frame in chunks, advancing ``progress`` by source frames."""
+    for chunk_indices, frames in source.iter_sampled(config.interval, config.chunk_size):
+        if progress is not None:
+            progress.update(int(frames.shape[0]) * config.interval)
+        yield chunk_indices, frames
+
+
+def _no_frames(source) -> VideoReadError:
+    return VideoReadError(f"{source.info.name}: no frames could be decoded")
 
 
 def track_camera(source, config: SeeTrekConfig) -> tuple[torch.Tensor, CameraTracker]:
     """Odometry alone over every ``config.interval``-th frame: (M,) frame numbers and the tracker."""
     tracker = CameraTracker(config, source.info.height, source.info.width)
-    return _scan(source, config, [tracker.update], None), tracker
+    indices = []
+    with torch.inference_mode(), torch_threads(config.odometry_threads):
+        for chunk_indices, frames in _sampled_chunks(source, config, None):
+            tracker.update(frames)
+            indices.append(chunk_indices)
+    if not indices:
+        raise _no_frames(source)
+    return torch.cat(indices).long(), tracker
 
 
 def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeatures, progress=None) -> VideoAnalysis:
     """Detect classes and track the camera over every ``config.interval``-th frame of ``source``.
+
+    Three stages overlap: a reader thread decodes ahead, a detector thread runs onnxruntime on each
+    chunk, and the calling thread runs odometry on the same chunk meanwhile (both release the GIL in
+    their kernels). ``config.detector_threads`` and ``config.odometry_threads`` budget the cores.
 
     Args:
         source: an open :class:`~seetrek_torch.video.VideoSource`.
@@ -105,11 +117,48 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
     """
     info = source.info
     tracker = CameraTracker(config, info.height, info.width, features)
+    indices, detections = [], deque()
     class_sets: list[frozenset] = []
-    indices = _scan(source, config, [lambda frames: class_sets.extend(detector.class_sets(frames)), tracker.update], progress)
+    timer = {"odometry": 0.0, "detector": 0.0, "wait_detector": 0.0, "wait_reader": 0.0}
+
+    def collect(future) -> None:
+        waited = time.perf_counter()
+        found, seconds = future.result()
+        timer["wait_detector"] += time.perf_counter() - waited
+        timer["detector"] += seconds
+        class_sets.extend(found)
+
+    start = time.perf_counter()
+    with (
+        torch.inference_mode(),
+        torch_threads(config.odometry_threads),
+        (progress if progress is not None else nullcontext()),
+        ThreadPoolExecutor(1, thread_name_prefix="seetrek-detect") as detect,
+        prefetch(_sampled_chunks(source, config, progress), depth=2) as chunks,
+    ):
+        while True:
+            waited = time.perf_counter()
+            chunk = next(chunks, None)
+            timer["wait_reader"] += time.perf_counter() - waited
+            if chunk is None:
+                break
+            chunk_indices, frames = chunk
+            detections.append(detect.submit(_timed, detector.class_sets, frames))
+            began = time.perf_counter()
+            tracker.update(frames)
+            timer["odometry"] += time.perf_counter() - began
+            indices.append(chunk_indices)
+            # at most two chunks wait for the detector, which bounds the frames held in memory
+            while len(detections) > 2 or (detections and detections[0].done()):
+                collect(detections.popleft())
+        while detections:
+            collect(detections.popleft())
+    if not indices:
+        raise _no_frames(source)
+    timer["total"] = time.perf_counter() - start
     rotations, centers, status = tracker.poses()
     return VideoAnalysis(
-        frame_indices=indices,
+        frame_indices=torch.cat(indices).long(),
         positions=centers,
         rotations=rotations,
         step_status=status,
@@ -118,4 +167,10 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
         num_frames=int(source.info.num_frames),
         size=(int(info.height), int(info.width)),
         intrinsics=tracker.intrinsics,
+        timings=timer,
     )
+
+
+def _timed(function, *args):
+    began = time.perf_counter()
+    return function(*args), time.perf_counter() - began

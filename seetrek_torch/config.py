@@ -27,6 +27,8 @@ class SeeTrekConfig:
         confidence: detection score threshold.
         iou: NMS IoU threshold (only for heads that need NMS).
         detector_threads: onnxruntime intra-op threads; None lets onnxruntime use every core.
+        odometry_threads: torch intra-op threads while analysing (restored after); odometry's
+            tensors are small, one thread wastes no time spinning beside the detector's. None: unchanged.
         intrinsics: camera matrix as a 3x3 nested list or ``(fx, fy, cx, cy)`` at source resolution;
             ``None`` assumes ``fov_degrees`` of horizontal field of view.
         fov_degrees: assumed horizontal field of view when ``intrinsics`` is None. 60 degrees is
@@ -52,6 +54,7 @@ class SeeTrekConfig:
     confidence: float = 0.25
     iou: float = 0.7
     detector_threads: Optional[int] = None
+    odometry_threads: Optional[int] = 1
     intrinsics: Any = None
     fov_degrees: float = 60.0
     odometry_width: int = 640

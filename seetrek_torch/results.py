@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import base64
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -32,6 +32,7 @@ class VideoAnalysis:
         num_frames: number of decoded source frames.
         size: (H, W) of the source frames.
         intrinsics: (3, 3) float64 camera matrix at source resolution.
+        timings: seconds spent per stage of the analysis pass (informative, not compared).
     """
 
     frame_indices: torch.Tensor
@@ -43,6 +44,7 @@ class VideoAnalysis:
     num_frames: int
     size: tuple
     intrinsics: torch.Tensor
+    timings: dict = field(default_factory=dict, compare=False)
 
     @property
     def step_ok(self) -> torch.Tensor:
@@ -65,6 +67,7 @@ class VideoAnalysis:
             "num_frames": int(self.num_frames),
             "size": [int(s) for s in self.size],
             "intrinsics": self.intrinsics.tolist(),
+            "timings": {k: float(v) for k, v in self.timings.items()},
         }
 
     @classmethod
@@ -82,6 +85,7 @@ class VideoAnalysis:
             num_frames=int(data["num_frames"]),
             size=tuple(int(s) for s in data["size"]),
             intrinsics=torch.tensor(data["intrinsics"], dtype=torch.float64),
+            timings=dict(data.get("timings", {})),
         )
 
 
