@@ -295,6 +295,8 @@ def refine_pnp(
         if (new_residual.reshape(-1).square() * w).sum() >= (flat.square() * w).sum():
             break
         r, t = new_r, new_t
+        if float(delta.norm()) < 1e-7:  # converged far below pixel level
+            break
     return r, t, _reprojection(r, t, x, n2)[0].norm(dim=1)
 
 

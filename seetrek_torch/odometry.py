@@ -7,7 +7,6 @@ from dataclasses import dataclass
 from typing import Any, Optional
 
 import torch
-from kornia.feature import match_smnn
 
 from .epipolar import (
     essential_ransac,
@@ -33,12 +32,24 @@ class StepStatus(enum.IntEnum):
     FIRST = 3  # the first frame defines the world
 
 
+def _nearest_two(similarity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per row: the largest and second-largest similarity and the column of the largest."""
+    best, index = similarity.max(dim=1)
+    second = similarity.scatter(1, index[:, None], float("-inf")).max(dim=1).values
+    return best, second, index
+
+
 def match_features(desc1: torch.Tensor, desc2: torch.Tensor, ratio: float, max_hamming: float) -> torch.Tensor:
-    """Mutual nearest neighbours passing Lowe's ratio test and a Hamming bound.
+    """Mutual nearest neighbours passing Lowe's ratio test both ways and a Hamming bound.
+
+    The matches of Kornia's ``match_smnn`` (tested against it), computed from one bfloat16 product:
+    for +-1 descriptors the dot products are even integers of at most D = 256 in size, exact in bfloat16,
+    and ``|a - b|^2 = 2 D - 2 a.b``. Kornia's matcher sorts full distance rows with ``topk`` and costs
+    ~15 ms for 700 x 700 descriptors here; two max passes over a bfloat16 product cost ~2 ms.
 
     Args:
         desc1: (N1, D) +-1 descriptors; desc2: (N2, D).
-        ratio: maximum ratio of the best to the second-best L2 distance.
+        ratio: maximum ratio of the nearest to the second-nearest L2 distance, in both directions.
         max_hamming: maximum Hamming distance as a fraction of D.
 
     Returns:
@@ -46,10 +57,19 @@ def match_features(desc1: torch.Tensor, desc2: torch.Tensor, ratio: float, max_h
     """
     if desc1.shape[0] < 2 or desc2.shape[0] < 2:
         return torch.zeros(0, 2, dtype=torch.long)
-    dists, idxs = match_smnn(desc1, desc2, th=ratio)
-    # for +-1 vectors, squared L2 distance is four times the Hamming distance
-    keep = dists.flatten() ** 2 / 4 <= max_hamming * desc1.shape[1]
-    return idxs[keep]
+    dim = desc1.shape[1]
+    similarity = (desc1.bfloat16() @ desc2.bfloat16().T).float()
+    best1, second1, nearest2 = _nearest_two(similarity)
+    best2, second2, nearest1 = _nearest_two(similarity.T)
+
+    def passes(best: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+        # ratio test on distances, squared on both sides: d_best^2 <= ratio^2 d_second^2
+        return (dim - best) <= ratio**2 * (dim - second)
+
+    rows = torch.arange(desc1.shape[0])
+    keep = (nearest1[nearest2] == rows) & passes(best1, second1) & passes(best2, second2)[nearest2]
+    keep &= (dim - best1) / 2 <= max_hamming * dim  # Hamming distance = (D - a.b) / 2
+    return torch.stack([rows[keep], nearest2[keep]], dim=1)
 
 
 @dataclass
@@ -103,6 +123,7 @@ class Odometry:
         "pnp_iterations": 8,
         "pnp_threshold_px": 1.5,
         "pnp_min_inlier_ratio": 0.5,
+        "pnp_confident_ratio": 0.9,
         "max_held": 2,
         "seed": 0,
     }
@@ -206,12 +227,15 @@ class Odometry:
         points = b1[have] * (known[have] / b1[have, 2])[:, None]
         n2 = b2[:, :2] / b2[:, 2:]
         best = None
-        starts = [self._relative, (torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64))]
-        for start_r, start_t in starts:
+        # the last pose against this keyframe is the natural start; no motion is the fallback when
+        # that start explains too few points (it can sit in the wrong basin of a near-planar view)
+        for start_r, start_t in (self._relative, (torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64))):
             r, t, error = refine_pnp(start_r, start_t, points, n2[have], c["pnp_iterations"])
             inliers = int((error * self._focal < c["pnp_threshold_px"]).sum())
             if torch.isfinite(t).all() and (best is None or inliers > best[2]):
                 best = (r, t, inliers)
+            if best is not None and best[2] >= c["pnp_confident_ratio"] * int(have.sum()):
+                break
         if best is None or best[2] < max(c["min_pnp_points"], c["pnp_min_inlier_ratio"] * int(have.sum())):
             return None
         rotation, translation = best[0], best[1]

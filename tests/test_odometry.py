@@ -147,3 +147,21 @@ def test_blank_frames_hold_the_pose_and_recover(features):
     assert torch.equal(out[2][1], out[1][1]), "the pose holds on a blank frame"
     assert out[3][2] == StepStatus.TRACKED, "the next frame matches the last good one"
     assert all(torch.isfinite(o[1]).all() for o in out)
+
+
+def test_matcher_equals_kornias_smnn_on_binary_descriptors():
+    from kornia.feature import match_smnn
+
+    g = torch.Generator().manual_seed(3)
+    a = torch.where(torch.rand(400, 256, generator=g) < 0.5, 1.0, -1.0)
+    order = torch.randperm(400, generator=g)
+    b = a[order].clone()
+    flips = torch.rand(400, 256, generator=g) < torch.linspace(0.0, 0.45, 400)[:, None]
+    b[flips] *= -1  # from exact copies to near noise: some pass the ratio test, some not
+    ours = match_features(a, b, 0.9, 1.0)
+    _, theirs = match_smnn(a, b, 0.9)
+    assert 50 < len(ours) < 400
+    assert torch.equal(ours, theirs)
+    # the Hamming bound drops the noisy half
+    bounded = match_features(a, b, 0.9, 0.1)
+    assert len(bounded) < len(ours) and bool((order[bounded[:, 1]] == bounded[:, 0]).all())
