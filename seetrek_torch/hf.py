@@ -135,7 +135,8 @@ class SeeTrekProcessor:
     messages (:func:`build_messages`: keyframes as images or as one video, per the preset, then the
     BEV and 3D images, then the prompt), applies the processor's chat template with the generation
     prompt, and calls the processor on the text and the unchanged uint8 images (it rescales them
-    once, itself). Several videos make one padded batch.
+    once, itself). Several videos make one padded batch: padded on the left for ``generate()``, on the
+    tokenizer's side when answers are given (training).
 
     Args:
         processor: a transformers ``ProcessorMixin`` with an image processor and a chat template:
@@ -220,7 +221,10 @@ class SeeTrekProcessor:
         blocks = [c[0]["content"] for c in conversations]
         images = [[b["image"] for b in content if b["type"] == "image"] for content in blocks]
         clips = [b["video"] for content in blocks for b in content if b["type"] == "video"]
-        kwargs = {**self.preset.get("processor_kwargs", {}), "padding": True, **processor_kwargs}
+        # generation prompts are padded on the left, so that generate() continues every row at its end
+        padding_side = "left" if answers is None else self.tokenizer.padding_side
+        kwargs = {**self.preset.get("processor_kwargs", {}), "padding": True, "padding_side": padding_side,
+                  **processor_kwargs}
         batch = self.processor(text=texts, images=images if any(images) else None, videos=clips or None,
                                return_tensors=return_tensors, **kwargs)
         if answers is not None:

@@ -52,7 +52,8 @@ def test_family_presets_are_chosen_from_the_processor(family, wrapped):
 def test_batch_runs_forward_and_generate(family, wrapped, short_videos):
     name, processor, model = family
     batch = wrapped(videos=short_videos, text=QUESTIONS)
-    assert batch["input_ids"].shape[0] == 2 and batch["attention_mask"].sum(1).ne(batch["input_ids"].shape[1]).any()
+    mask = batch["attention_mask"]
+    assert batch["input_ids"].shape[0] == 2 and (mask[:, 0] == 0).any() and mask[:, -1].all()  # left-padded
     placeholders = sum(int((batch["input_ids"] == i).sum()) for i in placeholder_ids(processor))
     assert placeholders == placeholder_count(name, processor, batch)
     with torch.no_grad():
