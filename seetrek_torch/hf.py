@@ -196,7 +196,7 @@ class SeeTrekProcessor:
             answers: optional answers; each becomes the assistant turn and ``labels`` (the answer
                 tokens, -100 elsewhere) are returned, for training.
             bounds: optional ``(start, end)`` seconds per video, for videos that are not encoded yet.
-            return_tensors: ``"pt"``.
+            return_tensors: the processor's tensor type; labels need ``"pt"``, the default.
             processor_kwargs: passed to the processor call, over the preset's ``processor_kwargs``.
 
         Returns:
