@@ -1,4 +1,4 @@
-"""Command line: ``seetrek VIDEO... --out DIR`` and ``seetrek build-detector``."""
+"""Command line: ``seetrek VIDEO... --out DIR``, ``seetrek batch MANIFEST --out DIR`` and ``seetrek build-detector``."""
 
 from __future__ import annotations
 
@@ -50,26 +50,33 @@ def _intrinsics(value: Optional[str]):
         raise argparse.ArgumentTypeError(f"--intrinsics: expected fx,fy,cx,cy or a JSON file, got {value!r}") from exc
 
 
-def _run(argv: Sequence[str]) -> int:
+def _add_settings(parser: argparse.ArgumentParser) -> None:
+    """The SeeTrekConfig options both ``seetrek`` and ``seetrek batch`` take."""
     defaults = SeeTrekConfig()
-    parser = argparse.ArgumentParser(prog="seetrek", description="See&Trek spatial prompts from videos.")
-    parser.add_argument("videos", nargs="+", metavar="VIDEO")
-    parser.add_argument("--out", required=True, type=Path, help="output directory (one folder per video)")
     parser.add_argument("--interval", type=int, default=defaults.interval, help="sample every N-th frame")
     parser.add_argument("--keyframes", type=int, default=defaults.keyframes, help="number of keyframes K")
     parser.add_argument("--selection", choices=SELECTION_METHODS, default=defaults.selection)
     parser.add_argument("--intrinsics", type=_intrinsics, default=None, help="fx,fy,cx,cy or a JSON file")
-    parser.add_argument("--question", default=None, help="question appended to the prompt")
     parser.add_argument("--detector", default=defaults.detector, help="'yolo26n' or a YOLO .onnx path")
+
+
+def _settings(args: argparse.Namespace) -> dict:
+    return {"interval": args.interval, "keyframes": args.keyframes, "selection": args.selection,
+            "intrinsics": args.intrinsics, "detector": args.detector}
+
+
+def _run(argv: Sequence[str]) -> int:
+    parser = argparse.ArgumentParser(prog="seetrek", description="See&Trek spatial prompts from videos.")
+    parser.add_argument("videos", nargs="+", metavar="VIDEO")
+    parser.add_argument("--out", required=True, type=Path, help="output directory (one folder per video)")
+    _add_settings(parser)
+    parser.add_argument("--question", default=None, help="question appended to the prompt")
     args = parser.parse_args(argv)
 
     from .module import SeeTrek
 
     try:
-        model = SeeTrek(
-            interval=args.interval, keyframes=args.keyframes, selection=args.selection,
-            intrinsics=args.intrinsics, detector=args.detector, show_progress=True,
-        )
+        model = SeeTrek(**_settings(args), show_progress=True)
     except SeeTrekError as exc:
         print(f"seetrek: error: {exc}", file=sys.stderr)
         return 2
@@ -86,6 +93,37 @@ def _run(argv: Sequence[str]) -> int:
     if failures:
         print(f"seetrek: {failures} of {len(args.videos)} video(s) failed", file=sys.stderr)
     return 1 if failures else 0
+
+
+def _batch(argv: Sequence[str]) -> int:
+    parser = argparse.ArgumentParser(
+        prog="seetrek batch", description="Analyse every video of a manifest, resumably, into one record per video.")
+    parser.add_argument("manifest", metavar="MANIFEST", help=".jsonl of {video, id?, intrinsics?, bounds?} or a list of paths")
+    parser.add_argument("--out", required=True, type=Path, help="output directory (records, images, summary.json)")
+    parser.add_argument("--engine", choices=("local", "ray"), default="local")
+    parser.add_argument("--workers", type=int, default=1, help="worker processes or Ray actors")
+    parser.add_argument("--threads", type=int, default=None, help="threads per worker (default: cores / workers)")
+    parser.add_argument("--format", choices=("jsonl", "parquet"), default="jsonl")
+    parser.add_argument("--images", action="store_true", help="also write the K + 2 images of each video")
+    parser.add_argument("--cache-dir", type=Path, default=None, help="share analyses with this AnalysisCache")
+    parser.add_argument("--retry-errors", action="store_true", help="process items that failed before again")
+    parser.add_argument("--ray-address", default=None, help="Ray cluster to connect to (default: $RAY_ADDRESS or local)")
+    _add_settings(parser)
+    args = parser.parse_args(argv)
+    from .distributed import preprocess
+
+    try:
+        summary = preprocess(args.manifest, args.out, engine=args.engine, workers=args.workers, threads=args.threads,
+                             images=args.images, cache_dir=args.cache_dir, format=args.format,
+                             retry_errors=args.retry_errors, ray_address=args.ray_address, progress=True,
+                             **_settings(args))
+    except SeeTrekError as exc:
+        print(f"seetrek batch: error: {exc}", file=sys.stderr)
+        return 2
+    for key, error in summary.failed.items():
+        print(f"seetrek batch: failed: {key}: {error}", file=sys.stderr)
+    print(summary)
+    return 1 if summary.failed else 0
 
 
 def _build_detector(argv: Sequence[str]) -> int:
@@ -107,6 +145,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["build-detector"]:
         return _build_detector(argv[1:])
+    if argv[:1] == ["batch"]:
+        return _batch(argv[1:])
     return _run(argv)
 
 

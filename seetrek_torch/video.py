@@ -6,14 +6,22 @@ with decord, the reader of MLLM tooling, once a scan has confirmed that decord s
 frames; before that, or when decord cannot open the file (AV1), PyAV reads too. decord trusts the
 container's frame count and loops forever in native code on a frame past the real end (dmlc/decord#373),
 hence the check.
+
+Every open, scan and read of a file runs on a watched thread: a decoder that produces no frame (and a demuxer
+no packet) for :func:`decode_timeout` seconds, a stalled network mount or a decoder stuck in a loop, is
+abandoned with a VideoReadError instead of hanging a DataLoader worker or a batch run.
 """
 
 from __future__ import annotations
 
 import os
+import queue
+import threading
+import time
 import warnings
+from contextlib import closing
 from dataclasses import dataclass, replace
-from typing import Iterator, Sequence
+from typing import Callable, Iterator, Sequence, TypeVar
 
 import av
 import numpy as np
@@ -22,9 +30,13 @@ from torch import Tensor
 
 from .errors import InputError, VideoReadError
 
-__all__ = ["VideoInfo", "VideoSource", "open_video", "READERS"]
+__all__ = ["VideoInfo", "VideoSource", "open_video", "READERS", "decode_timeout", "stalled_decoders",
+           "DECODE_TIMEOUT_ENV"]
 
 READERS = ("auto", "decord", "pyav")
+DECODE_TIMEOUT_ENV = "SEETREK_DECODE_TIMEOUT"
+_DEFAULT_DECODE_TIMEOUT = 60.0
+_T = TypeVar("_T")
 
 
 @dataclass(frozen=True)
@@ -56,6 +68,7 @@ class VideoSource:
 
     def __init__(self, info: VideoInfo) -> None:
         self._info = info
+        self._abandoned = False
 
     @property
     def info(self) -> VideoInfo:
@@ -78,13 +91,15 @@ class VideoSource:
         for value, label in ((interval, "interval"), (chunk_size, "chunk_size")):
             if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
                 raise InputError(f"{self._info.name}: {label} must be an int >= 1, got {value!r}")
+        self._check_usable()
         indices, frames = [], []
-        for index, frame in self._scan(interval):
-            indices.append(index)
-            frames.append(frame)
-            if len(frames) == chunk_size:
-                yield torch.tensor(indices), torch.stack(frames)
-                indices, frames = [], []
+        with closing(self._watched(lambda: self._scan(interval))) as scanned:
+            for index, frame in scanned:
+                indices.append(index)
+                frames.append(frame)
+                if len(frames) == chunk_size:
+                    yield torch.tensor(indices), torch.stack(frames)
+                    indices, frames = [], []
         if frames:
             yield torch.tensor(indices), torch.stack(frames)
 
@@ -99,7 +114,8 @@ class VideoSource:
         """
         wanted = _index_list(indices, self._info)
         unique = sorted(set(wanted))
-        found = self._read(unique) if unique else {}
+        self._check_usable()
+        found = _first(self._watched(lambda: iter((self._read(unique),)))) if unique else {}
         missing = [index for index in unique if index not in found]
         if missing:
             raise InputError(f"{self._info.name}: frame(s) {missing[:5]} could not be decoded, though the "
@@ -116,6 +132,18 @@ class VideoSource:
 
     def __exit__(self, *exc_info) -> None:
         self.close()
+
+    def _watched(self, job: Callable[[], Iterator[_T]]) -> Iterator[_T]:
+        """The items of ``job()``, produced on a watched thread; a stall marks this source abandoned."""
+        return _watched(job, self._info.name, on_stall=self._abandon)
+
+    def _abandon(self) -> None:
+        # the stalled thread may still hold and change this source's decoder state
+        self._abandoned = True
+
+    def _check_usable(self) -> None:
+        if self._abandoned:
+            raise VideoReadError(f"{self._info.name}: its decoder stalled earlier and was abandoned")
 
     def _scan(self, interval: int) -> Iterator[tuple[int, Tensor]]:
         """``(index, uint8 (3, H, W))`` of every ``interval``-th frame; updates the count at the end."""
@@ -156,7 +184,9 @@ def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: flo
         raise VideoReadError(f"{path}: is a directory, not a video file")
     if os.path.getsize(path) == 0:
         raise VideoReadError(f"{path}: the file is empty (0 bytes)")
-    return _DecordVideo(path) if reader == "decord" else _PyAVVideo(path, read_with_decord=reader == "auto")
+    if reader == "decord":
+        return _first(_watched(lambda: iter((_DecordVideo(path),)), path))
+    return _first(_watched(lambda: iter((_PyAVVideo(path, read_with_decord=reader == "auto"),)), path))
 
 
 class _TensorVideo(VideoSource):
@@ -232,7 +262,9 @@ class _PyAVVideo(VideoSource):
     def _decode(self, container: av.container.InputContainer) -> Iterator[av.VideoFrame]:
         """Decoded frames until the end, or until the first damaged packet of a truncated or corrupt file."""
         try:
-            yield from container.decode(container.streams.video[0])
+            for frame in container.decode(container.streams.video[0]):
+                _beat()
+                yield frame
         except av.FFmpegError as error:
             warnings.warn(f"{self._path}: decoding stopped early ({error})", stacklevel=3)
 
@@ -244,7 +276,7 @@ class _PyAVVideo(VideoSource):
     def _demux_count(self) -> int:
         """Frame count from the packets, for containers that state neither count nor duration."""
         with self._open() as container:
-            return sum(1 for packet in container.demux(container.streams.video[0]) if packet.size)
+            return sum(1 for packet in _demux(container) if packet.size)
 
     def _scan(self, interval: int) -> Iterator[tuple[int, Tensor]]:
         timestamps, keyframes = [], []
@@ -306,7 +338,7 @@ class _PyAVVideo(VideoSource):
     def _index_packets(self) -> None:
         """Frame timestamps and keyframe flags from the packets, without decoding."""
         with self._open() as container:
-            packets = [(packet.pts, bool(packet.is_keyframe)) for packet in container.demux(container.streams.video[0])
+            packets = [(packet.pts, bool(packet.is_keyframe)) for packet in _demux(container)
                        if packet.size and not packet.is_discard]
         if all(pts is not None for pts, _ in packets):
             packets.sort()  # decode order to presentation order
@@ -376,6 +408,7 @@ class _DecordVideo(VideoSource):
             except self._library.DECORDError as error:
                 warnings.warn(f"{self._path}: decoding stopped early ({_first_line(error)})", stacklevel=3)
                 break
+            _beat()
             count = index + 1
             if index % interval == 0:
                 yield index, torch.from_numpy(frame.asnumpy()).permute(2, 0, 1)
@@ -389,10 +422,18 @@ class _DecordVideo(VideoSource):
                 found[index] = torch.from_numpy(reader[index].asnumpy()).permute(2, 0, 1)
             except self._library.DECORDError:
                 break
+            _beat()
         return found
 
     def close(self) -> None:
         self._reader = None
+
+
+def _demux(container: av.container.InputContainer) -> Iterator[av.Packet]:
+    """The packets of the first video stream, each one a sign of progress for the watchdog."""
+    for packet in container.demux(container.streams.video[0]):
+        _beat()
+        yield packet
 
 
 def _count_from_duration(container: av.container.InputContainer, stream: av.video.VideoStream, fps: float) -> int:
@@ -427,3 +468,121 @@ def _index_list(indices: Sequence[int] | Tensor, info: VideoInfo) -> list[int]:
 def _first_line(error: Exception) -> str:
     """The first line of an error message (decord's carry a stack trace)."""
     return str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+
+
+def decode_timeout() -> float | None:
+    """Seconds a decoder may go without a frame before it is abandoned; None when the watchdog is off.
+
+    ``$SEETREK_DECODE_TIMEOUT`` (read on every open, scan and read, so DataLoader and batch workers
+    inherit it) overrides the default of 60 s; ``0`` turns the watchdog off.
+    """
+    text = os.environ.get(DECODE_TIMEOUT_ENV, "").strip()
+    try:
+        seconds = float(text) if text else _DEFAULT_DECODE_TIMEOUT
+    except ValueError as error:
+        raise InputError(f"${DECODE_TIMEOUT_ENV} must be a number of seconds, got {text!r}") from error
+    if not seconds >= 0:
+        raise InputError(f"${DECODE_TIMEOUT_ENV} must be >= 0, got {text!r}")
+    return seconds or None
+
+
+_ABANDONED: list[threading.Thread] = []
+_ABANDONED_LOCK = threading.Lock()
+
+
+def stalled_decoders() -> int:
+    """Decoder threads of this process that were abandoned and are still running.
+
+    Python cannot stop a thread, so a decoder stuck in native code keeps its core; a worker process
+    that sees a non-zero count can retire and be replaced.
+    """
+    with _ABANDONED_LOCK:
+        _ABANDONED[:] = [thread for thread in _ABANDONED if thread.is_alive()]
+        return len(_ABANDONED)
+
+
+_ITEM, _END, _ERROR = "item", "end", "error"
+
+
+class _DecodeThread(threading.Thread):
+    """Runs one decoding job, handing its items over one at a time and noting the time of each step."""
+
+    def __init__(self, job: Callable[[], Iterator], name: str) -> None:
+        super().__init__(name=f"seetrek-decode {name}", daemon=True)
+        self.job = job
+        self.handoff: queue.Queue = queue.Queue(maxsize=1)  # one item in flight keeps memory as before
+        self.stop = threading.Event()
+        self.last_progress = time.monotonic()
+
+    def run(self) -> None:
+        items = None
+        try:
+            items = self.job()
+            for item in items:
+                if not self._hand_over(_ITEM, item):
+                    return
+            self._hand_over(_END, None)
+        except BaseException as error:  # re-raised in the consumer's thread
+            self._hand_over(_ERROR, error)
+        finally:
+            if hasattr(items, "close"):
+                items.close()
+
+    def _hand_over(self, kind: str, value) -> bool:
+        """Queue ``(kind, value)``; False when the consumer has gone."""
+        while not self.stop.is_set():
+            try:
+                self.handoff.put((kind, value), timeout=0.1)
+            except queue.Full:
+                continue
+            self.last_progress = time.monotonic()  # the consumer may have kept it waiting
+            return True
+        return False
+
+
+def _beat() -> None:
+    """Record progress of the decoding job running on this thread, if it is watched."""
+    thread = threading.current_thread()
+    if isinstance(thread, _DecodeThread):
+        thread.last_progress = time.monotonic()
+
+
+def _watched(job: Callable[[], Iterator[_T]], name: str, on_stall: Callable[[], None] | None = None) -> Iterator[_T]:
+    """The items of ``job()``, produced on a :class:`_DecodeThread` that is abandoned when it stalls.
+
+    Raises:
+        VideoReadError: no progress for :func:`decode_timeout` seconds (after ``on_stall()``).
+    """
+    timeout = decode_timeout()
+    if timeout is None:
+        yield from job()
+        return
+    thread = _DecodeThread(job, name)
+    thread.start()
+    try:
+        while True:
+            waited = time.monotonic() - thread.last_progress
+            try:
+                kind, value = thread.handoff.get(timeout=max(timeout - waited, 0.01))
+            except queue.Empty:
+                if time.monotonic() - thread.last_progress < timeout:
+                    continue
+                with _ABANDONED_LOCK:
+                    _ABANDONED.append(thread)
+                if on_stall is not None:
+                    on_stall()
+                raise VideoReadError(f"{name}: the decoder made no progress for {timeout:g} s and was "
+                                     f"abandoned (${DECODE_TIMEOUT_ENV} sets the limit)") from None
+            if kind == _ERROR:
+                raise value
+            if kind == _END:
+                return
+            yield value
+    finally:
+        thread.stop.set()
+
+
+def _first(items: Iterator[_T]) -> _T:
+    """The first item of a watched job, closing it."""
+    with closing(items) as iterator:
+        return next(iterator)

@@ -60,3 +60,13 @@ def analysis_cache_dir(tmp_path_factory) -> Path:
     """One analysis cache for the whole session, so each test video is analysed once."""
     return tmp_path_factory.mktemp("analysis_cache")
 
+
+@pytest.fixture(scope="session")
+def room_frames() -> torch.Tensor:
+    """A 2-second walk through the rendered room, 160x120 at 30 fps, as uint8 (60, 3, 120, 160) frames."""
+    from seetrek_torch.intrinsics import default_intrinsics
+    from seetrek_torch.synthetic import render_room, smooth_path
+
+    rotations, centers = smooth_path(900)
+    size = (120, 160)
+    return render_room(rotations[300:360], centers[300:360], default_intrinsics(*size).float(), size, chunk_size=16)

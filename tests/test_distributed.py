@@ -1,0 +1,150 @@
+"""seetrek_torch.distributed: manifests, the local and Ray engines, records, resuming, the batch CLI."""
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from seetrek_torch import ConfigError, InputError, SeeTrek, VideoAnalysis
+from seetrek_torch.cli import main
+from seetrek_torch.distributed import preprocess, read_manifest, read_records
+from seetrek_torch.synthetic import write_video
+
+INTRINSICS = [140.0, 140.0, 80.0, 60.0]
+
+
+def analysis_content(analysis: dict) -> dict:
+    """A VideoAnalysis dict without its stage timings, which differ from run to run."""
+    return {key: value for key, value in analysis.items() if key != "timings"}
+
+
+def without_timing(records: dict) -> dict:
+    """Records without the seconds they took."""
+    return {key: {k: analysis_content(v) if k == "analysis" else v for k, v in record.items() if k != "seconds"}
+            for key, record in records.items()}
+
+
+@pytest.fixture(scope="module")
+def manifest(room_frames, corrupt_video, tmp_path_factory) -> Path:
+    """Two 1-second clips (one with its own intrinsics, one with bounds) and a corrupt file, as JSONL."""
+    folder = tmp_path_factory.mktemp("dataset")
+    write_video(room_frames[:30], folder / "a.mp4")
+    write_video(room_frames[30:], folder / "b.mp4")
+    path = folder / "manifest.jsonl"
+    entries = [{"video": "a.mp4", "intrinsics": INTRINSICS}, {"video": "b.mp4", "bounds": [0.2, 0.9], "id": "b"},
+               {"video": str(corrupt_video)}]
+    path.write_text("".join(json.dumps(entry) + "\n" for entry in entries))
+    return path
+
+
+@pytest.fixture(scope="module")
+def local_run(built_detector, manifest, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("local")
+    summary = preprocess(manifest, out, workers=2, images=True, keyframes=4)
+    assert (summary.total, summary.done_before, summary.ok, len(summary.failed)) == (3, 0, 2, 1)
+    return out
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
+    yield ray
+    ray.shutdown()
+
+
+def test_records_hold_lossless_analyses_and_images(local_run, manifest, corrupt_video):
+    records = read_records(local_run)
+    assert set(records) == {"a.mp4", "b", str(corrupt_video)}
+    bad = records[str(corrupt_video)]
+    assert bad["status"] == "error" and bad["error"].startswith("VideoReadError: ") and "corrupt.mp4" in bad["error"]
+    analysis = VideoAnalysis.from_dict(records["a.mp4"]["analysis"])
+    assert len(analysis) == 8 and analysis.num_frames == 30
+    assert torch.allclose(analysis.intrinsics[0, 0], torch.tensor(INTRINSICS[0], dtype=torch.float64))
+    # the module's own analysis in this process, with the item's intrinsics
+    direct = SeeTrek(intrinsics=INTRINSICS).analyze(manifest.parent / "a.mp4")
+    assert analysis_content(direct.to_dict()) == analysis_content(records["a.mp4"]["analysis"])
+    # K keyframes (inside the bounds for b) + BEV + 3D, relative to the output folder
+    for key in ("a.mp4", "b"):
+        names = [Path(image).name for image in records[key]["images"]]
+        assert [n[:9] for n in names[:4]] == ["keyframe_"] * 4 and names[4:] == ["bev.png", "trajectory_3d.png"]
+        assert all((local_run / image).stat().st_size > 0 for image in records[key]["images"])
+    numbers = [int(Path(image).stem[-6:]) for image in records["b"]["images"][:4]]
+    assert all(0.2 * 30 <= n <= 0.9 * 30 for n in numbers)
+    summary = json.loads((local_run / "summary.json").read_text())
+    assert summary["ok"] == 2 and len(summary["failed"]) == 1
+
+
+def test_rerun_skips_done_items_and_retries_errors_on_request(local_run, manifest):
+    before = (local_run / "records.jsonl").read_bytes()
+    again = preprocess(manifest, local_run, workers=2, images=True, keyframes=4)
+    assert (again.done_before, again.processed) == (3, 0)
+    assert (local_run / "records.jsonl").read_bytes() == before
+    retried = preprocess(manifest, local_run, images=True, keyframes=4, retry_errors=True)
+    assert (retried.done_before, retried.processed, retried.ok) == (2, 1, 0)
+    assert len((local_run / "records.jsonl").read_text().splitlines()) == 4  # the failed item twice
+    assert len(read_records(local_run)) == 3
+
+
+def test_ray_engine_equals_the_local_engine(ray_session, local_run, manifest, tmp_path):
+    summary = preprocess(manifest, tmp_path, engine="ray", workers=2, images=True, keyframes=4)
+    assert (summary.ok, len(summary.failed), summary.engine) == (2, 1, "ray")
+    local, remote = read_records(local_run), read_records(tmp_path)
+    assert without_timing(remote) == without_timing(local)
+    for record in local.values():
+        for image in record.get("images", []):
+            assert (tmp_path / image).read_bytes() == (local_run / image).read_bytes()
+    assert preprocess(manifest, tmp_path, engine="ray", workers=1, keyframes=4).processed == 0
+
+
+def test_ray_engine_with_one_worker_and_parquet(ray_session, local_run, manifest, tmp_path):
+    summary = preprocess(manifest, tmp_path, engine="ray", workers=1, format="parquet", keyframes=4)
+    assert (summary.ok, len(summary.failed)) == (2, 1)
+    assert [p.name.startswith("part-") for p in (tmp_path / "records").iterdir()] == [True]
+    parquet = without_timing(read_records(tmp_path))
+    jsonl = without_timing(read_records(local_run))
+    assert {k: {f: v for f, v in r.items() if f != "images"} for k, r in jsonl.items()} == parquet
+
+
+def test_torn_last_line_is_cut_off_on_resume(built_detector, manifest, local_run, tmp_path):
+    first, second = (local_run / "records.jsonl").read_bytes().splitlines(keepends=True)[:2]
+    (tmp_path / "records.jsonl").write_bytes(first + second[: len(second) // 2])  # a run killed mid-line
+    summary = preprocess(manifest, tmp_path, keyframes=4)
+    assert (summary.done_before, summary.processed) == (1, 2)
+    records = [json.loads(line) for line in (tmp_path / "records.jsonl").read_text().splitlines()]
+    assert len(records) == 3 and len(read_records(tmp_path)) == 3
+
+
+def test_manifest_forms_and_errors(tmp_path):
+    (tmp_path / "list.txt").write_text("# scans\nx.mp4\n\n/data/y.mp4\n")
+    items = read_manifest(tmp_path / "list.txt")
+    assert [i["key"] for i in items] == ["x.mp4", "/data/y.mp4"]
+    assert items[0]["path"] == str(tmp_path / "x.mp4") and items[1]["path"] == "/data/y.mp4"
+    assert [i["key"] for i in read_manifest(["x.mp4", {"video": "x.mp4", "id": "x2", "extra": 1}])] == ["x.mp4", "x2"]
+    for text, message in (('{"video": "a.mp4"}\n{"video": "a.mp4"}\n', "listed twice"),
+                          ('{"video": "a.mp4"\n', "line 1: invalid JSON"),
+                          ('{"path": "a.mp4"}\n', "'video'"),
+                          ('{"video": "a.mp4", "id": 3}\n', "'id' must be a string")):
+        (tmp_path / "m.jsonl").write_text(text)
+        with pytest.raises(InputError, match=message):
+            read_manifest(tmp_path / "m.jsonl")
+    with pytest.raises(InputError, match="cannot be read"):
+        read_manifest(tmp_path / "missing.jsonl")
+
+
+def test_bad_options_fail_before_any_work(manifest, tmp_path):
+    for options in ({"engine": "spark"}, {"workers": 0}, {"format": "csv"}, {"threads": 1.5}, {"keyframes": 0}):
+        with pytest.raises(ConfigError):
+            preprocess(manifest, tmp_path, **options)
+    assert not (tmp_path / "records.jsonl").exists()
+
+
+def test_batch_command(built_detector, manifest, tmp_path, capsys):
+    code = main(["batch", str(manifest), "--out", str(tmp_path), "--keyframes", "4", "--format", "parquet"])
+    captured = capsys.readouterr()
+    assert code == 1  # the corrupt file
+    assert "2 ok, 1 failed" in captured.out and "failed: " in captured.err and "corrupt.mp4" in captured.err
+    assert main(["batch", str(manifest), "--out", str(tmp_path), "--keyframes", "4", "--format", "parquet"]) == 0
+    assert "0 video(s) processed" in capsys.readouterr().out
+    assert main(["batch", str(manifest), "--out", str(tmp_path), "--engine", "local", "--workers", "0"]) == 2
