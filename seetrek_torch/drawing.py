@@ -77,19 +77,22 @@ def draw_markers(frames: torch.Tensor, labels: Sequence[int], colors: torch.Tens
         raise InputError(f"need {k} labels and (K, 3) colours, got {len(labels)} and {tuple(colors.shape)}")
     rgb = colors if colors.dtype == torch.uint8 else (colors.double().clamp(0, 1) * 255).round().to(torch.uint8)
     cx, cy, radius = marker_geometry(h, w)
-    yy, xx = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    # all work happens on the marker's bounding box; the rest of the frame is copied as is
+    y0, y1, x0, x1 = max(cy - radius, 0), min(cy + radius + 1, h), max(cx - radius, 0), min(cx + radius + 1, w)
+    yy, xx = torch.meshgrid(torch.arange(y0, y1), torch.arange(x0, x1), indexing="ij")
     disc = ((xx - cx) ** 2 + (yy - cy) ** 2 <= radius**2)[None]
-    ink = torch.zeros(k, h, w, dtype=torch.bool)
+    ink = torch.zeros(k, y1 - y0, x1 - x0, dtype=torch.bool)
     for i, label in enumerate(labels):
         text = str(int(label))
         mask = text_mask(text, _text_scale(text, radius))
         th, tw = mask.shape
         top, left = cy - th // 2, cx - tw // 2
-        y0, x0 = max(top, 0), max(left, 0)
-        y1, x1 = min(top + th, h), min(left + tw, w)
-        ink[i, y0:y1, x0:x1] = mask[y0 - top : y1 - top, x0 - left : x1 - left]
+        ty0, tx0, ty1, tx1 = max(top, y0), max(left, x0), min(top + th, y1), min(left + tw, x1)
+        ink[i, ty0 - y0 : ty1 - y0, tx0 - x0 : tx1 - x0] = mask[ty0 - top : ty1 - top, tx0 - left : tx1 - left]
     # a one-pixel dark outline keeps white digits legible on the light (yellow) end of viridis
     outline = F.max_pool2d(ink[:, None].float(), 3, 1, 1)[:, 0].bool() & ~ink
-    out = torch.where(disc[:, None], rgb[:, :, None, None], frames)
-    out = torch.where(outline[:, None] & disc[:, None], torch.zeros((), dtype=torch.uint8), out)
-    return torch.where(ink[:, None], torch.full((), 255, dtype=torch.uint8), out)
+    box = torch.where(disc[:, None], rgb[:, :, None, None], frames[:, :, y0:y1, x0:x1])
+    box = torch.where(outline[:, None] & disc[:, None], torch.zeros((), dtype=torch.uint8), box)
+    out = frames.clone()
+    out[:, :, y0:y1, x0:x1] = torch.where(ink[:, None], torch.full((), 255, dtype=torch.uint8), box)
+    return out
