@@ -111,8 +111,8 @@ def main() -> None:
     if args.json:
         environment = {"python": platform.python_version(), "torch": torch.__version__,
                        "cores": len(os.sched_getaffinity(0)), "platform": platform.platform()}
-        args.json.write_text(json.dumps({"settings": vars(args) | {"json": str(args.json)}, "environment": environment,
-                                         "results": rows}, indent=1))
+        settings = {key: value for key, value in vars(args).items() if key not in ("json", "one")}
+        args.json.write_text(json.dumps({"settings": settings, "environment": environment, "results": rows}, indent=1))
 
 
 if __name__ == "__main__":
