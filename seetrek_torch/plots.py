@@ -62,8 +62,9 @@ def render_bev(
     colors = viridis(torch.linspace(0, 1, len(p))).numpy()
     fig = _figure(size)
     ax = fig.add_subplot(1, 1, 1)
-    segments = np.stack([np.c_[u[:-1], v[:-1]], np.c_[u[1:], v[1:]]], axis=1)
-    ax.add_collection(LineCollection(segments, colors=colors[:-1], linewidths=2))
+    if len(p) > 1:  # a single sampled frame has no path, only its marker
+        segments = np.stack([np.c_[u[:-1], v[:-1]], np.c_[u[1:], v[1:]]], axis=1)
+        ax.add_collection(LineCollection(segments, colors=colors[:-1], linewidths=2))
     k = keyframes.numpy()
     ax.scatter(u[k], v[k], c=colors[k], s=60, edgecolors="black", zorder=3)
     for i in k:
@@ -91,7 +92,9 @@ def render_trajectory_3d(
     fig = _figure(size)
     ax = fig.add_subplot(1, 1, 1, projection="3d")
     points = np.c_[x, y, z]
-    ax.add_collection3d(Line3DCollection(np.stack([points[:-1], points[1:]], axis=1), colors=colors[:-1], linewidths=2))
+    if len(p) > 1:
+        segments = np.stack([points[:-1], points[1:]], axis=1)
+        ax.add_collection3d(Line3DCollection(segments, colors=colors[:-1], linewidths=2))
     k = keyframes.numpy()
     ax.scatter(x[k], y[k], z[k], c=colors[k], s=40, edgecolors="black", depthshade=False)
     for i in k:

@@ -31,6 +31,8 @@ def balanced_topk(class_sets: Sequence[frozenset], k: int) -> list[int]:
     if k >= m:
         return list(range(m))
     chosen = _richest(range(m), class_sets)
+    if k == 1:
+        return [chosen]
     selected, pool = [chosen], set(class_sets[chosen])
     rest = [i for i in range(m) if i != chosen]
     for segment in np.array_split(np.asarray(rest), k - 1):

@@ -19,7 +19,7 @@ finite32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
 finite64 = st.floats(allow_nan=False, allow_infinity=False)
 PROPERTIES = settings(max_examples=150, deadline=None)
 # K = 1 is left out of the properties until Balanced-TopK handles it (test_balanced_topk_with_one_keyframe)
-keyframe_counts = st.integers(2, 12)
+keyframe_counts = st.integers(1, 12)
 
 
 def select(sets, k, method, valid):
@@ -63,8 +63,6 @@ def test_keyframes_lie_inside_the_time_bounds(sets, k, method, interval, fps, st
         assert bool(inside[chosen].all())
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError, reason="balanced_topk splits the other frames into k - 1 = 0 "
-                   "segments: numpy 'number sections must be larger than 0' (reported to the lead)")
 def test_balanced_topk_with_one_keyframe():
     sets = [frozenset({"tv"}), frozenset({"tv", "chair"}), frozenset()]
     assert select_keyframes(sets, 1, "balanced").tolist() == [1]  # the richest frame (eq. 1)

@@ -54,8 +54,6 @@ EXPECTED = {
     "negative_focal": ("InputError", "focal lengths must be positive"),
     "bounds_outside": ("InputError", "hold no sampled frame"),
 }
-PLOT_BUG = pytest.mark.xfail(strict=True, reason="one sampled frame: plots.render_trajectory_3d raises ValueError "
-                                                 "'need at least one array to concatenate' (reported to the lead)")
 
 
 def remux_faststart(source: Path, target: Path) -> None:
@@ -162,8 +160,7 @@ def corpus_run(built_detector, corpus, tmp_path_factory) -> tuple[dict, float]:
     return records, seconds
 
 
-@pytest.mark.parametrize("case", [pytest.param(case, marks=PLOT_BUG) if case in ("one_frame", "two_frames") else case
-                                  for case in EXPECTED])
+@pytest.mark.parametrize("case", list(EXPECTED))
 def test_corpus_case_in_batch_mode(corpus_run, case):
     records, _ = corpus_run
     record = records[case]
@@ -194,7 +191,6 @@ def test_corpus_details(corpus_run):
     assert seconds < TIME_BOUND * 3
 
 
-@PLOT_BUG
 def test_one_sampled_frame_directly(built_detector, corpus):
     """The reproducer: SeeTrek on a one-frame video."""
     with pytest.warns(UserWarning, match="falling back to uniform"):
