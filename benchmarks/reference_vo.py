@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 import torch
 
-__all__ = ["KITTI_INTRINSICS", "ReferenceTrack", "reference_odometry"]
+__all__ = ["KITTI_INTRINSICS", "ReferenceTrack", "ReferenceOdometry", "reference_odometry"]
 
 # The authors' tooling uses KITTI's camera matrix for every video.
 KITTI_INTRINSICS = np.array([[718.8560, 0.0, 607.1928], [0.0, 718.8560, 185.2157], [0.0, 0.0, 1.0]])
@@ -39,6 +39,8 @@ class ReferenceTrack:
         sampled: sampled frames seen, the first one included.
         error: the exception when OpenCV (or anything else) threw and the video was dropped, else None.
         compute_s: seconds spent on odometry (grey conversion to pose), decoding excluded.
+        features_s: of which ORB and matching (``detectAndCompute``, ``match``, the point lists).
+        pose_s: of which ``findEssentialMat``, ``recoverPose`` and the chaining.
     """
 
     frame_indices: list[int] = field(default_factory=list)
@@ -47,11 +49,74 @@ class ReferenceTrack:
     sampled: int = 0
     error: str | None = None
     compute_s: float = 0.0
+    features_s: float = 0.0
+    pose_s: float = 0.0
 
 
 def _grey(frame: torch.Tensor) -> np.ndarray:
     """uint8 RGB ``(3, H, W)`` -> uint8 ``(H, W)``, as their ``cvtColor(BGR2GRAY)`` of a decoded frame."""
     return cv2.cvtColor(np.ascontiguousarray(frame.permute(1, 2, 0).numpy()), cv2.COLOR_RGB2GRAY)
+
+
+class ReferenceOdometry:
+    """The body of their loop, one sampled grey frame at a time; the poses accumulate in ``track``.
+
+    Exceptions propagate: the caller decides, as their ``try/except`` around the whole video does.
+    """
+
+    def __init__(self, intrinsics: np.ndarray) -> None:
+        self.track = ReferenceTrack()
+        self.k = np.asarray(intrinsics, dtype=np.float64)
+        self.orb = cv2.ORB_create(2000)
+        self.matcher = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True)
+        self.prev_kp = self.prev_des = None
+
+    def update(self, index: int, grey: np.ndarray) -> bool:
+        """Process sampled frame ``index`` (uint8 ``(H, W)``); True when it got a pose by a step.
+
+        Their loop runs YOLO on exactly those frames (not on the first one, nor on a skipped one).
+        """
+        track = self.track
+        track.sampled += 1
+        start = time.perf_counter()
+        kp, des = self.orb.detectAndCompute(grey, None)
+        points = self._matched_points(kp, des)
+        matched = time.perf_counter()
+        track.features_s += matched - start
+        if self.prev_kp is None:
+            self.prev_kp, self.prev_des = kp, des
+            track.frame_indices.append(index)
+            track.rotations.append(np.eye(3))
+            track.positions.append(np.zeros(3))
+            return False
+        stepped = points is not None and self._pose(index, *points)
+        track.pose_s += time.perf_counter() - matched
+        if stepped:
+            self.prev_kp, self.prev_des = kp, des
+        return stepped
+
+    def _matched_points(self, kp, des) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(pts1, pts2)`` of the cross-checked matches with the previous frame; None where they ``continue``."""
+        if self.prev_kp is None or des is None or self.prev_des is None:
+            return None
+        matches = self.matcher.match(self.prev_des, des)
+        if len(matches) < 8:
+            return None
+        pts1 = np.float32([self.prev_kp[m.queryIdx].pt for m in matches])
+        pts2 = np.float32([kp[m.trainIdx].pt for m in matches])
+        return pts1, pts2
+
+    def _pose(self, index: int, pts1: np.ndarray, pts2: np.ndarray) -> bool:
+        """Their essential matrix and pose step; appends a pose unless they would ``continue``."""
+        essential, _ = cv2.findEssentialMat(pts2, pts1, self.k, method=cv2.RANSAC, threshold=1.0)
+        if essential is None:
+            return False
+        _, rotation, translation, _ = cv2.recoverPose(essential, pts2, pts1, self.k)
+        track = self.track
+        track.rotations.append(track.rotations[-1] @ rotation)
+        track.positions.append(track.rotations[-2] @ translation.ravel() + track.positions[-1])
+        track.frame_indices.append(index)
+        return True
 
 
 def reference_odometry(frames: Iterable[tuple[int, torch.Tensor]], intrinsics: np.ndarray) -> ReferenceTrack:
@@ -64,42 +129,13 @@ def reference_odometry(frames: Iterable[tuple[int, torch.Tensor]], intrinsics: n
     Returns:
         The chained poses; on an OpenCV exception, what was chained so far with ``error`` set.
     """
-    track = ReferenceTrack()
-    k = np.asarray(intrinsics, dtype=np.float64)
-    orb = cv2.ORB_create(2000)
-    matcher = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True)
-    prev_kp = prev_des = None
+    odometry = ReferenceOdometry(intrinsics)
+    track = odometry.track
     try:
         for index, frame in frames:
-            track.sampled += 1
             start = time.perf_counter()
-            kp, des = orb.detectAndCompute(_grey(frame), None)
-            if prev_kp is None:
-                prev_kp, prev_des = kp, des
-                track.frame_indices.append(index)
-                track.rotations.append(np.eye(3))
-                track.positions.append(np.zeros(3))
-            elif des is not None and prev_des is not None:
-                _step(track, index, kp, des, prev_kp, prev_des, matcher, k)
-                if track.frame_indices[-1] == index:
-                    prev_kp, prev_des = kp, des
+            odometry.update(index, _grey(frame))
             track.compute_s += time.perf_counter() - start
     except Exception as exc:  # their try/except around the whole video
         track.error = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
     return track
-
-
-def _step(track: ReferenceTrack, index: int, kp, des, prev_kp, prev_des, matcher, k: np.ndarray) -> None:
-    """One of their frame-to-frame steps; appends a pose unless they would ``continue``."""
-    matches = matcher.match(prev_des, des)
-    if len(matches) < 8:
-        return
-    pts1 = np.float32([prev_kp[m.queryIdx].pt for m in matches])
-    pts2 = np.float32([kp[m.trainIdx].pt for m in matches])
-    essential, _ = cv2.findEssentialMat(pts2, pts1, k, method=cv2.RANSAC, threshold=1.0)
-    if essential is None:
-        return
-    _, rotation, translation, _ = cv2.recoverPose(essential, pts2, pts1, k)
-    track.rotations.append(track.rotations[-1] @ rotation)
-    track.positions.append(track.rotations[-2] @ translation.ravel() + track.positions[-1])
-    track.frame_indices.append(index)

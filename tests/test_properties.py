@@ -18,7 +18,6 @@ class_sets = st.lists(st.frozensets(st.sampled_from(CLASSES)), min_size=1, max_s
 finite32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
 finite64 = st.floats(allow_nan=False, allow_infinity=False)
 PROPERTIES = settings(max_examples=150, deadline=None)
-# K = 1 is left out of the properties until Balanced-TopK handles it (test_balanced_topk_with_one_keyframe)
 keyframe_counts = st.integers(1, 12)
 
 
