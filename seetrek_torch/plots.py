@@ -32,6 +32,17 @@ def _to_tensor(fig: Figure) -> torch.Tensor:
     return torch.from_numpy(rgba[..., :3].copy()).permute(2, 0, 1).contiguous()
 
 
+def _runs(points: np.ndarray, colors: np.ndarray, max_runs: int = 150) -> tuple[list, np.ndarray]:
+    """The path (M, d) as at most ``max_runs`` joined polylines, each with the colour of its middle.
+
+    Matplotlib builds one Path object per segment; a 900-frame path drawn point to point spent half
+    of the plotting time there, and 150 colour steps are indistinguishable from 900.
+    """
+    edges = np.unique(np.linspace(0, len(points) - 1, min(max_runs, len(points) - 1) + 1).round().astype(int))
+    runs = [points[a : b + 1] for a, b in zip(edges[:-1], edges[1:])]
+    return runs, colors[(edges[:-1] + edges[1:]) // 2]
+
+
 def _colorbar(fig: Figure, ax, frame_numbers: Sequence[int], **kw) -> None:
     norm = Normalize(vmin=frame_numbers[0], vmax=max(frame_numbers[-1], frame_numbers[0] + 1))
     bar = fig.colorbar(ScalarMappable(norm=norm, cmap="viridis"), ax=ax, **kw)
@@ -63,8 +74,8 @@ def render_bev(
     fig = _figure(size)
     ax = fig.add_subplot(1, 1, 1)
     if len(p) > 1:  # a single sampled frame has no path, only its marker
-        segments = np.stack([np.c_[u[:-1], v[:-1]], np.c_[u[1:], v[1:]]], axis=1)
-        ax.add_collection(LineCollection(segments, colors=colors[:-1], linewidths=2))
+        runs, run_colors = _runs(np.c_[u, v], colors)
+        ax.add_collection(LineCollection(runs, colors=run_colors, linewidths=2))
     k = keyframes.numpy()
     ax.scatter(u[k], v[k], c=colors[k], s=60, edgecolors="black", zorder=3)
     for i in k:
@@ -93,8 +104,8 @@ def render_trajectory_3d(
     ax = fig.add_subplot(1, 1, 1, projection="3d")
     points = np.c_[x, y, z]
     if len(p) > 1:
-        segments = np.stack([points[:-1], points[1:]], axis=1)
-        ax.add_collection3d(Line3DCollection(segments, colors=colors[:-1], linewidths=2))
+        runs, run_colors = _runs(points, colors)
+        ax.add_collection3d(Line3DCollection(runs, colors=run_colors, linewidths=2))
     k = keyframes.numpy()
     ax.scatter(x[k], y[k], z[k], c=colors[k], s=40, edgecolors="black", depthshade=False)
     for i in k:
