@@ -43,9 +43,9 @@ def text_mask(text: str, scale: int) -> torch.Tensor:
     return bitmap.repeat_interleave(scale, 0).repeat_interleave(scale, 1)
 
 
-def marker_geometry(height: int, width: int) -> tuple[int, int, int]:
-    """Centre (x, y) and radius of the marker disc: top-right, radius 7% of the shorter side."""
-    radius = max(10, round(0.07 * min(height, width)))
+def marker_geometry(height: int, width: int, radius_fraction: float = 0.07) -> tuple[int, int, int]:
+    """Centre (x, y) and radius of the marker disc: top-right, radius a fraction of the shorter side."""
+    radius = max(10, round(radius_fraction * min(height, width)))
     margin = radius + max(4, radius // 3)
     return width - margin, margin, radius
 
@@ -59,13 +59,16 @@ def _text_scale(text: str, radius: int) -> int:
     return scale
 
 
-def draw_markers(frames: torch.Tensor, labels: Sequence[int], colors: torch.Tensor) -> torch.Tensor:
+def draw_markers(
+    frames: torch.Tensor, labels: Sequence[int], colors: torch.Tensor, radius_fraction: float = 0.07
+) -> torch.Tensor:
     """Draw a filled disc in ``colors`` with ``labels`` in white (outlined in black) on each frame.
 
     Args:
         frames: (K, 3, H, W) uint8 RGB.
         labels: K non-negative integers (source frame numbers).
         colors: (K, 3) RGB floats in [0, 1] or uint8.
+        radius_fraction: disc radius as a fraction of the shorter side.
 
     Returns:
         (K, 3, H, W) uint8, a new tensor.
@@ -76,7 +79,7 @@ def draw_markers(frames: torch.Tensor, labels: Sequence[int], colors: torch.Tens
     if len(labels) != k or colors.shape != (k, 3):
         raise InputError(f"need {k} labels and (K, 3) colours, got {len(labels)} and {tuple(colors.shape)}")
     rgb = colors if colors.dtype == torch.uint8 else (colors.double().clamp(0, 1) * 255).round().to(torch.uint8)
-    cx, cy, radius = marker_geometry(h, w)
+    cx, cy, radius = marker_geometry(h, w, radius_fraction)
     # all work happens on the marker's bounding box; the rest of the frame is copied as is
     y0, y1, x0, x1 = max(cy - radius, 0), min(cy + radius + 1, h), max(cx - radius, 0), min(cx + radius + 1, w)
     yy, xx = torch.meshgrid(torch.arange(y0, y1), torch.arange(x0, x1), indexing="ij")

@@ -7,6 +7,8 @@ A preset is a JSON object:
 - ``frame_size``: long side in pixels that larger keyframes are downscaled to before the markers are
   drawn, or ``null`` to keep the source resolution.
 - ``plot_size``: ``[height, width]`` of the BEV and 3D images, or ``null`` for the keyframes' size.
+- ``marker``: ``{"radius_fraction": r}``, the marker disc's radius as a fraction of the keyframe's
+  shorter side (default 0.07).
 - ``selection``: defaults for :func:`config_from_preset`: ``interval``, ``keyframes``, ``method``.
 - ``processor_kwargs``: keyword arguments for the transformers processor call (see ``seetrek_torch.hf``).
 - ``name``, ``description``: free text.
@@ -26,7 +28,9 @@ __all__ = ["load_preset", "available_presets", "config_from_preset"]
 
 _PROMPT_KEYS = ("universal", "trajectory", "points", "point_format", "point_separator")
 _FRAMES_AS = ("images", "video")
-_KEYS = ("name", "description", "prompt", "frames_as", "frame_size", "plot_size", "selection", "processor_kwargs")
+_KEYS = (
+    "name", "description", "prompt", "frames_as", "frame_size", "plot_size", "selection", "processor_kwargs", "marker",
+)
 # preset selection key -> SeeTrekConfig field
 _SELECTION = {"interval": "interval", "keyframes": "keyframes", "method": "selection"}
 
@@ -66,6 +70,10 @@ def _validate(preset: Any, origin: str) -> dict[str, Any]:
     if plot_size is not None and not (isinstance(plot_size, list) and len(plot_size) == 2
                                       and all(_is_size(s) for s in plot_size)):
         raise ConfigError(f"preset {origin}: plot_size must be null or [height, width] of ints >= 16, got {plot_size!r}")
+    marker = preset.get("marker", {})
+    radius = marker.get("radius_fraction", 0.07) if isinstance(marker, dict) else None
+    if set(marker) - {"radius_fraction"} or not isinstance(radius, (int, float)) or not 0.02 <= radius <= 0.3:
+        raise ConfigError(f"preset {origin}: marker must be {{\"radius_fraction\": 0.02..0.3}}, got {marker!r}")
     selection = preset.get("selection", {})
     if not isinstance(selection, dict) or set(selection) - set(_SELECTION):
         raise ConfigError(f"preset {origin}: selection must be an object with keys among {list(_SELECTION)}")

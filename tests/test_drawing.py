@@ -51,3 +51,22 @@ def test_marker_inputs_are_checked():
         draw_markers(torch.zeros(2, 3, 50, 50, dtype=torch.uint8), [1], torch.zeros(2, 3))
     with pytest.raises(InputError):
         text_mask("-3", 1)
+
+
+def test_marker_radius_follows_the_preset_setting(tmp_path):
+    import json
+
+    from seetrek_torch.errors import ConfigError
+    from seetrek_torch.presets import load_preset
+
+    frames = torch.zeros(1, 3, 200, 300, dtype=torch.uint8)
+    colour = torch.tensor([[1.0, 0.0, 0.0]])
+    small = (draw_markers(frames, [7], colour)[0, 0] == 255).sum()
+    large = (draw_markers(frames, [7], colour, radius_fraction=0.14)[0, 0] == 255).sum()
+    assert large > 3 * small  # the red disc's area grows with the radius squared
+    preset = json.loads(json.dumps(load_preset("default")))
+    preset["marker"] = {"radius_fraction": 0.5}
+    path = tmp_path / "big.json"
+    path.write_text(json.dumps(preset))
+    with pytest.raises(ConfigError, match="marker"):
+        load_preset(path)
