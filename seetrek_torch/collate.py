@@ -16,6 +16,7 @@ from .errors import ConfigError, DetectorError, InputError, ItemError
 from .module import SeeTrek
 from .resize import fit_long_side
 from .video import open_video
+from .pipeline import available_cores
 
 __all__ = ["SeeTrekCollator", "ResultBatch", "BatchInfo", "SkippedItem", "UniformFrames", "uniform_frames", "ON_ERROR"]
 
@@ -101,10 +102,6 @@ def uniform_frames(video: Any, keyframes: int, question: str, error: str = "", b
         indices = torch.linspace(first, last, keyframes).round().long().unique()
         frames = source.read(indices.tolist())
     return UniformFrames(fit_long_side(frames, frame_size), indices, question, error)
-
-
-def _available_cores() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def _item_name(item: Any, index: int) -> str:
@@ -195,7 +192,7 @@ class SeeTrekCollator:
         if info is None or self._pid == os.getpid():
             return
         self._pid = os.getpid()
-        threads = self.worker_threads or max(1, _available_cores() // info.num_workers)
+        threads = self.worker_threads or max(1, available_cores() // info.num_workers)
         # torch keeps the one thread DataLoader gives each worker: more OpenMP threads in a child forked
         # from a process that has run parallel ops deadlock in libgomp. A session inherited through fork
         # has lost its thread pool, so a fresh module opens its own.

@@ -25,6 +25,7 @@ from .png import encode_png
 from .records import FORMATS, open_store, read_records, record_key, write_atomically
 from .selection import valid_mask
 from .video import DECODE_TIMEOUT_ENV, decode_timeout, open_video, stalled_decoders
+from .pipeline import available_cores
 
 __all__ = ["preprocess", "read_manifest", "read_records", "BatchSummary", "ENGINES", "FORMATS"]
 
@@ -370,10 +371,6 @@ def _run_ray(todo: list[dict], worker_args: dict, workers: int, address: Optiona
             ray.shutdown()
 
 
-def _available_cores() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-
-
 def preprocess(
     manifest: Union[str, os.PathLike, Sequence],
     out_dir: Union[str, os.PathLike],
@@ -441,7 +438,7 @@ def preprocess(
                                workers=workers, out_dir=str(out))
         if todo:
             if threads is None and engine == "local":
-                threads = max(1, _available_cores() // workers)
+                threads = max(1, available_cores() // workers)
             worker_args = {"config": config, "out_dir": str(out), "images": images, "threads": threads,
                            "cache_dir": None if cache_dir is None else os.fspath(cache_dir),
                            "decode_timeout": decode_timeout()}

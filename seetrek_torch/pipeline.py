@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import queue
 import threading
 from contextlib import contextmanager
@@ -9,7 +10,7 @@ from typing import Iterable, Iterator, Optional, TypeVar
 
 import torch
 
-__all__ = ["prefetch", "torch_threads"]
+__all__ = ["prefetch", "torch_threads", "available_cores"]
 
 T = TypeVar("T")
 _DONE = object()
@@ -75,3 +76,8 @@ def torch_threads(count: Optional[int]) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+def available_cores() -> int:
+    """Cores this process may run on (its affinity mask where the OS has one), for thread budgets."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
