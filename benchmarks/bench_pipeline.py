@@ -1,0 +1,694 @@
+"""End-to-end speed and memory (issue 4): seetrek_torch against the authors' tooling and the decode + detector floor.
+
+Run from the repository root with the venv's python (needs OpenCV and Ultralytics, the ``test`` extra)::
+
+    python benchmarks/bench_pipeline.py [--video PATH] [--size WxH] [--minutes M] [--runs R] [--json PATH]
+                                        [--fast-overrides JSON] [--methods reference,paper,fast,floor]
+                                        [--cache-dir DIR] [--smoke]
+
+The default input is a rendered 2-minute walk of several laps through the textured room (``smooth_path``, two laps
+a minute), 640x480 at 30 fps, rendered a second at a time straight into the encoder and cached outside the
+repository by ``sequences.render`` (``$SEETREK_CACHE_DIR/bench``, else ``~/.cache/seetrek_torch/bench``). The
+1-minute video (``--minutes 1``) is the first minute of the 2-minute one.
+
+Every measurement is a job run in a fresh subprocess, so its peak RSS (the process's ``VmHWM``) is its own; the
+runs are interleaved (run 1 of every job, then run 2, ...) so that a change in the machine's load spreads over all
+methods. Wall times are medians over ``--runs``; imports are outside the timed region, model loading inside.
+
+- ``reference``: the authors' tooling (``tools/multi-proc-video-skip.py`` of their repository): ``cv2.VideoCapture``
+  reading every frame, their odometry on every N-th frame (``reference_vo.ReferenceOdometry``, KITTI intrinsics
+  as their tool), Ultralytics ``YOLO(yolo26n.pt)`` with its default settings on each frame that got a pose,
+  then their Balanced-TopK (:func:`authors_selection`).
+- ``ours paper``: ``SeeTrek()`` (N = 4, K = 8, detector at 640), ``seetrek(video)``: keyframes with markers, both
+  plots and the prompt.
+- ``ours fast``: ``SeeTrek(**fast_overrides)``, by default :data:`FAST_OVERRIDES`.
+- floor, each measured alone: ``decode`` (PyAV threaded decoding of every frame, only every N-th converted to an
+  RGB array), ``scan`` (our ``open_video(...).iter_sampled(N)``, what the analysis reads) and ``detector`` (our
+  ``Detector.class_sets`` on chunks of sampled frames decoded ahead, outside the timer) at each detector setting.
+  The floor of a configuration is ``decode`` + its ``detector``.
+
+Keyframe agreement with the reference: our K keyframes are matched one to one with the reference's (closest pairs
+first) when they lie within +-N source frames; for matched pairs the Jaccard index of the class sets (ours from
+the analysis, theirs from Ultralytics' detections) is averaged. Numbers on a shared machine are indicative; the
+JSON keeps every run and the load average around it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Callable
+
+HERE = Path(__file__).resolve().parent
+DEFAULT_JSON = HERE / "results" / "pipeline.json"
+# The fast profile: a quarter of the detector's pixels and of the odometry's; what it costs in class sets and
+# keyframes is what the run's agreement columns report.
+FAST_OVERRIDES = {"detector_size": 320, "odometry_width": 320}
+LAPS_PER_MINUTE = 2.0
+SMOKE_SECONDS, SMOKE_SIZE = 3.0, (240, 320)
+METHODS = ("reference", "paper", "fast", "floor")
+READ_AHEAD = 64  # sampled frames decoded before the detector floor times them
+PER_FRAME = ("detections", "class_sets")  # per-frame results: kept for the first run only
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The authors' keyframe selection
+
+
+def authors_selection(counts: list[tuple[int, list[str]]], fps: float, max_frame: int,
+                      num_segments: int = 8) -> list[int]:
+    """Their Balanced-TopK (``get_index_with_selection_by_count_diverse`` and its fallback), re-implemented.
+
+    Args:
+        counts: ``(source frame, detected class names, one per detection)`` of every detected frame.
+        fps: frame rate (their time bounds are unset, so it only scales the open interval).
+        max_frame: frames numbered above it are left out. The function documents it as the video's last
+            frame; their call site passes the number of detected frames (see the benchmark's notes).
+        num_segments: keyframes wanted (K).
+
+    Returns:
+        Sorted source frame numbers. The richest frame (most detections, earliest) comes first; then each of
+        ``K - 1`` equal segments (the last takes the remainder) gives the frame minimising
+        ``(|classes & pool| - 2 * detections, frame)`` and the pool grows. Their pool is the richest frame's own
+        set object, so that frame, met again in its segment, overlaps the whole pool, and it can be chosen twice
+        (then fewer distinct frames come back). With fewer than K frames in range they fall back to K frames
+        evenly spaced over all detected frames.
+    """
+    end = min(round(1e9 * fps), max_frame)
+    valid = sorted((frame, names) for frame, names in counts if 0 <= frame <= end)
+    if len(valid) < num_segments:
+        frames = [frame for frame, _ in counts]
+        return [frames[int(i)] for i in _linspace_floor(len(frames) - 1, num_segments)] if frames else []
+    frames = [frame for frame, _ in valid]
+    detections = [len(names) for _, names in valid]
+    classes = [set(names) for _, names in valid]
+    richest = max(range(len(valid)), key=lambda i: (detections[i], -frames[i]))
+    chosen, pool = [richest], set(classes[richest])
+    remaining = num_segments - 1
+    length = len(valid) // remaining if remaining else len(valid)
+    for segment in range(remaining):
+        stop = (segment + 1) * length if segment < remaining - 1 else len(valid)
+        candidates = range(segment * length, stop)
+        if not candidates:
+            continue
+
+        def score(i: int) -> tuple[int, int]:
+            overlap = len(pool) if i == richest else len(classes[i] & pool)
+            return overlap - 2 * detections[i], frames[i]
+
+        best = min(candidates, key=score)
+        chosen.append(best)
+        pool |= classes[best]
+    return sorted(frames[i] for i in chosen)
+
+
+def _linspace_floor(stop: int, num: int) -> list[int]:
+    """``np.linspace(0, stop, num, dtype=int)`` (truncation) without numpy."""
+    if num == 1:
+        return [0]
+    return [int(stop * i / (num - 1)) for i in range(num)]
+
+
+def keyframe_agreement(ours: list[int], ours_classes: list[list[str]], ref: list[int], ref_classes: list[list[str]],
+                       tolerance: int) -> dict[str, Any]:
+    """How many of ``ours`` lie within ``tolerance`` frames of a distinct reference keyframe, and the mean Jaccard
+    index of the class sets of those pairs (two empty sets count as equal)."""
+    ref_sets = {frame: set(names) for frame, names in zip(ref, ref_classes, strict=True)}
+    distinct = sorted(ref_sets)
+    pairs = sorted((abs(o - r), i, j) for i, o in enumerate(ours) for j, r in enumerate(distinct)
+                   if abs(o - r) <= tolerance)
+    used_ours, used_ref, matched = set(), set(), []
+    for _, i, j in pairs:
+        if i in used_ours or j in used_ref:
+            continue
+        used_ours.add(i)
+        used_ref.add(j)
+        a, b = set(ours_classes[i]), ref_sets[distinct[j]]
+        matched.append({"ours": ours[i], "reference": distinct[j],
+                        "jaccard": len(a & b) / len(a | b) if a | b else 1.0})
+    jaccards = [pair["jaccard"] for pair in matched]
+    return {"matched": len(matched), "of": len(ours), "reference_distinct": len(distinct), "tolerance": tolerance,
+            "mean_jaccard": statistics.fmean(jaccards) if jaccards else None,
+            "pairs": sorted(matched, key=lambda pair: pair["ours"])}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Jobs, each run in its own process. Each imports only what it measures, so that its peak RSS is its own.
+
+
+class Clock:
+    """Wall and process CPU seconds since creation (after a job's imports), named stage totals, and the resident
+    memory at creation (what the imports cost)."""
+
+    def __init__(self) -> None:
+        self.rss_start_mb = _status_mb("VmRSS")
+        self.start, self.cpu_start = time.perf_counter(), time.process_time()
+        self.stages: dict[str, float] = {}
+
+    def add(self, stage: str, seconds: float) -> None:
+        self.stages[stage] = self.stages.get(stage, 0.0) + seconds
+
+    def timed(self, stage: str, function: Callable, *args, **kwargs):
+        began = time.perf_counter()
+        try:
+            return function(*args, **kwargs)
+        finally:
+            self.add(stage, time.perf_counter() - began)
+
+    def result(self, **extra: Any) -> dict[str, Any]:
+        return {"wall_s": time.perf_counter() - self.start, "cpu_s": time.process_time() - self.cpu_start,
+                "stages": self.stages, "rss_imports_mb": self.rss_start_mb, **extra}
+
+
+def job_reference(spec: dict[str, Any]) -> dict[str, Any]:
+    """The authors' tooling over the video (Ultralytics is configured offline by the parent's environment)."""
+    import cv2
+    from ultralytics import YOLO
+
+    from reference_vo import KITTI_INTRINSICS, ReferenceOdometry
+
+    interval, keyframes, weights = spec["interval"], spec["keyframes"], spec["weights"]
+    clock = Clock()
+    model = clock.timed("setup", lambda: YOLO(weights).to("cpu"))
+    capture = cv2.VideoCapture(spec["video"])
+    fps = capture.get(cv2.CAP_PROP_FPS)
+    odometry = ReferenceOdometry(KITTI_INTRINSICS)
+    counts, frames, error = [], 0, None
+    try:
+        while True:
+            ok, frame = clock.timed("decode", capture.read)
+            if not ok:
+                break
+            index, frames = frames, frames + 1
+            if index % interval:
+                continue
+            began = time.perf_counter()
+            stepped = odometry.update(index, cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY))
+            clock.add("odometry", time.perf_counter() - began)
+            if stepped:
+                found = clock.timed("yolo", model, frame, verbose=False)[0]
+                counts.append((index, [model.names[int(c)] for c in found.boxes.cls.tolist()]))
+    except Exception as exc:  # their try/except around the whole video
+        error = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+    finally:
+        capture.release()
+    # their timers sit inside the odometry step; what remains of it is the grey conversion and the loop
+    track = odometry.track
+    clock.add("orb_matching", clock.stages.pop("odometry", 0.0) - track.pose_s)
+    clock.add("essential_pose", track.pose_s)
+    chosen = clock.timed("selection", authors_selection, counts, fps, frames, keyframes)
+    as_called = authors_selection(counts, fps, len(counts), keyframes)
+    names = dict(counts)
+    return clock.result(frames=frames, sampled=track.sampled, detected=len(counts), error=error,
+                        keyframes=chosen, keyframe_classes=[sorted(set(names[f])) for f in chosen],
+                        keyframes_as_called=as_called,
+                        keyframe_classes_as_called=[sorted(set(names[f])) for f in as_called],
+                        detections=counts)
+
+
+def job_ours(spec: dict[str, Any]) -> dict[str, Any]:
+    """``seetrek(video)`` with the given overrides; analyze and encode timed on the way."""
+    import dataclasses
+
+    from seetrek_torch import SeeTrek
+
+    clock = Clock()
+    seetrek = clock.timed("setup", SeeTrek, **spec["overrides"])
+    # forward calls self.analyze and self.encode: timing them on the instance keeps the product path intact
+    for stage in ("analyze", "encode"):
+        method = getattr(seetrek, stage)
+        setattr(seetrek, stage, lambda *a, _m=method, _s=stage, **k: clock.timed(_s, _m, *a, **k))
+    result = seetrek(spec["video"])
+    analysis = result.analysis
+    position = {frame: i for i, frame in enumerate(analysis.frame_indices.tolist())}
+    chosen = result.keyframe_indices.tolist()
+    outputs = {"keyframes": list(result.keyframes.shape), "bev": list(result.bev.shape),
+               "trajectory_3d": list(result.trajectory_3d.shape), "prompt_chars": len(result.prompt)}
+    done = clock.result(frames=analysis.num_frames, sampled=len(analysis), keyframes=chosen,
+                        keyframe_classes=[sorted(analysis.class_sets[position[f]]) for f in chosen],
+                        class_sets={frame: sorted(analysis.class_sets[i]) for frame, i in position.items()},
+                        outputs=outputs, config={f.name: getattr(seetrek.config, f.name)
+                                                 for f in dataclasses.fields(seetrek.config)})
+    # the analysis' own stage timings, where the library records them
+    done["stages"].update({f"analyze.{k}": float(v) for k, v in getattr(analysis, "timings", {}).items()})
+    return done
+
+
+def job_decode(spec: dict[str, Any]) -> dict[str, Any]:
+    """PyAV threaded decoding of every frame, every ``interval``-th converted to an RGB array."""
+    import av
+
+    clock = Clock()
+    frames = sampled = 0
+    with av.open(spec["video"]) as container:
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"
+        for index, frame in enumerate(container.decode(stream)):
+            if index % spec["interval"] == 0:
+                frame.to_ndarray(format="rgb24")
+                sampled += 1
+            frames = index + 1
+    return clock.result(frames=frames, sampled=sampled)
+
+
+def job_scan(spec: dict[str, Any]) -> dict[str, Any]:
+    """Our streaming scan, as the analysis reads the video."""
+    from seetrek_torch import SeeTrekConfig
+    from seetrek_torch.video import open_video
+
+    config = SeeTrekConfig().replace(**spec["overrides"])
+    clock = Clock()
+    sampled = 0
+    with open_video(spec["video"], reader=config.reader) as source:
+        for indices, _ in source.iter_sampled(config.interval, config.chunk_size):
+            sampled += len(indices)
+        frames = source.info.num_frames
+    return clock.result(frames=frames, sampled=sampled)
+
+
+def job_detector(spec: dict[str, Any]) -> dict[str, Any]:
+    """Our detector alone on the sampled frames, in the analysis' chunks; decoding is not timed."""
+    import torch
+
+    from seetrek_torch import SeeTrekConfig
+    from seetrek_torch.detection import Detector
+    from seetrek_torch.video import open_video
+
+    config = SeeTrekConfig().replace(**spec["overrides"])
+    clock = Clock()
+    detector = clock.timed("setup", Detector, config.detector, size=config.detector_size,
+                           confidence=config.confidence, iou=config.iou, threads=config.detector_threads)
+    clock.timed("setup", lambda: detector.session)
+    decode_s, sampled, held = 0.0, 0, []
+
+    def detect() -> None:
+        for frames in held:
+            clock.timed("detect", detector.class_sets, frames)
+        held.clear()
+
+    with torch.inference_mode(), open_video(spec["video"], reader=config.reader) as source:
+        chunks = source.iter_sampled(config.interval, config.chunk_size)
+        while True:
+            began = time.perf_counter()
+            chunk = next(chunks, None)
+            decode_s += time.perf_counter() - began
+            if chunk is None:
+                break
+            held.append(chunk[1])
+            sampled += len(chunk[0])
+            if len(held) * config.chunk_size >= READ_AHEAD:
+                detect()
+        detect()
+    done = clock.result(sampled=sampled, ms_per_frame=1000 * clock.stages.get("detect", 0.0) / max(sampled, 1))
+    done["wall_s"] -= decode_s
+    done["untimed_decode_s"] = decode_s
+    return done
+
+
+JOBS = {"reference": job_reference, "ours": job_ours, "decode": job_decode, "scan": job_scan,
+        "detector": job_detector}
+
+
+def _status_mb(field: str) -> float | None:
+    """A memory field of ``/proc/self/status`` in MB (Linux), else None."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return None
+
+
+def _peak_rss_mb() -> float:
+    """This process's peak resident set: ``VmHWM``, which exec resets, whereas ``ru_maxrss`` can carry the
+    parent's peak over a vfork; ``ru_maxrss`` where there is no ``/proc``."""
+    peak = _status_mb("VmHWM")
+    return peak if peak is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def worker(kind: str, spec: dict[str, Any], out: Path) -> int:
+    load = os.getloadavg()[0]
+    result = JOBS[kind](spec)
+    result.update(peak_rss_mb=_peak_rss_mb(), load_before=load, load_after=os.getloadavg()[0])
+    out.write_text(json.dumps(result))
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The parent: video, jobs, runs, summary
+
+
+def prepare_video(args: argparse.Namespace) -> dict[str, Any]:
+    """The input video: ``--video``, or the cached render of the walk."""
+    if args.video is not None:
+        import av
+
+        with av.open(str(args.video)) as container:
+            stream = container.streams.video[0]
+            return {"path": str(args.video), "rendered": False, "frames": stream.frames,
+                    "fps": float(stream.average_rate or 0), "size": [stream.height, stream.width]}
+    from sequences import FPS, Sequence, render
+
+    frames = round(args.seconds * FPS)
+    walk = Sequence("walk", "smooth", frames, {"laps": LAPS_PER_MINUTE * args.seconds / 60})
+    print(f"video: {frames} frames at {args.size[1]}x{args.size[0]} (rendered once, then cached in {args.cache_dir})",
+          file=sys.stderr)
+    began = time.perf_counter()
+    rendered, cached = render(walk, frames, args.size, root=args.cache_dir)
+    return {"path": str(rendered.video), "rendered": True, "cached": cached, "render_s": time.perf_counter() - began,
+            "frames": frames, "fps": FPS, "size": list(args.size), "laps": walk.params["laps"]}
+
+
+def build_jobs(args: argparse.Namespace, video: str) -> dict[str, tuple[str, dict[str, Any]]]:
+    """Job name -> (kind, spec)."""
+    from seetrek_torch import SeeTrekConfig
+    from seetrek_torch.detector_build import _source_weights
+
+    paper, fast = SeeTrekConfig(), SeeTrekConfig().replace(**args.fast_overrides)
+    jobs: dict[str, tuple[str, dict[str, Any]]] = {}
+    if "reference" in args.methods:
+        jobs["reference"] = ("reference", {"video": video, "interval": paper.interval, "keyframes": paper.keyframes,
+                                           "weights": str(_source_weights())})
+    if "paper" in args.methods:
+        jobs["ours paper"] = ("ours", {"video": video, "overrides": {}})
+    if "fast" in args.methods:
+        jobs["ours fast"] = ("ours", {"video": video, "overrides": args.fast_overrides})
+    if "floor" in args.methods:
+        for config, overrides in ((paper, {}), (fast, args.fast_overrides)):
+            jobs.setdefault(f"decode N={config.interval}", ("decode", {"video": video, "interval": config.interval}))
+            jobs.setdefault(f"scan N={config.interval}", ("scan", {"video": video, "overrides": overrides}))
+            jobs.setdefault(f"detector {config.detector_size}", ("detector", {"video": video, "overrides": overrides}))
+    return jobs
+
+
+def run_job(kind: str, spec: dict[str, Any], env: dict[str, str], folder: Path) -> dict[str, Any]:
+    out = folder / "job.json"
+    out.unlink(missing_ok=True)
+    command = [sys.executable, str(Path(__file__).resolve()), "--worker", kind, "--spec", json.dumps(spec),
+               "--worker-out", str(out)]
+    done = subprocess.run(command, env=env, capture_output=True, text=True)
+    if done.returncode != 0 or not out.exists():
+        raise RuntimeError(f"{kind} job failed (exit {done.returncode}):\n{done.stderr[-3000:]}")
+    return json.loads(out.read_text())
+
+
+def summarize(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Medians over runs (peak RSS: the largest); the keyframes of the first run, and whether all runs agree."""
+    first = runs[0]
+    stages = {key: statistics.median(run["stages"].get(key, 0.0) for run in runs) for key in first["stages"]}
+    summary = {"wall_s": statistics.median(run["wall_s"] for run in runs),
+               "cpu_s": statistics.median(run["cpu_s"] for run in runs),
+               "peak_rss_mb": max(run["peak_rss_mb"] for run in runs), "stages": stages,
+               "wall_runs": [run["wall_s"] for run in runs]}
+    for key in ("frames", "sampled", "detected", "error", "keyframes", "keyframe_classes", "keyframes_as_called",
+                "keyframe_classes_as_called", "outputs", "config", "untimed_decode_s", "rss_imports_mb",
+                *PER_FRAME):
+        if key in first:
+            summary[key] = first[key]
+    if "ms_per_frame" in first:
+        summary["ms_per_frame"] = statistics.median(run["ms_per_frame"] for run in runs)
+    if "keyframes" in first:
+        summary["keyframes_stable"] = all(run["keyframes"] == first["keyframes"] for run in runs)
+    return summary
+
+
+def explain_agreement(results: dict[str, Any], tolerance: int, keyframes: int) -> dict[str, Any]:
+    """Where keyframe disagreement comes from: the detectors (class sets frame by frame) or the selection rules
+    (our Balanced-TopK run on the reference's detections)."""
+    from seetrek_torch.selection import balanced_topk
+
+    ref = results["reference"]
+    theirs = {frame: set(names) for frame, names in ref["detections"]}
+    frames = sorted(theirs)
+    ours_on_theirs = [frames[i] for i in balanced_topk([frozenset(theirs[f]) for f in frames], keyframes)]
+    found = {"our_selection_on_reference_detections": ours_on_theirs,
+             "vs_reference_keyframes": keyframe_agreement(ours_on_theirs, [sorted(theirs[f]) for f in ours_on_theirs],
+                                                          ref["keyframes"], ref["keyframe_classes"], tolerance)}
+    for name in ("ours paper", "ours fast"):
+        if name not in results:
+            continue
+        ours = {int(frame): set(names) for frame, names in results[name]["class_sets"].items()}
+        common = sorted(set(ours) & set(theirs))
+        jaccards = [len(ours[f] & theirs[f]) / len(ours[f] | theirs[f]) if ours[f] | theirs[f] else 1.0
+                    for f in common]
+        found[name] = {
+            "frames_compared": len(common),
+            "class_sets_equal_share": sum(ours[f] == theirs[f] for f in common) / max(len(common), 1),
+            "mean_frame_jaccard": statistics.fmean(jaccards) if jaccards else None,
+            "vs_our_selection_on_reference_detections": keyframe_agreement(
+                results[name]["keyframes"], results[name]["keyframe_classes"], ours_on_theirs,
+                [sorted(theirs[f]) for f in ours_on_theirs], tolerance)}
+    return found
+
+
+def floors(results: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
+    """Floor of each configuration: decode + its detector, each measured alone."""
+    from seetrek_torch import SeeTrekConfig
+
+    found = {}
+    for name, overrides in (("paper", {}), ("fast", args.fast_overrides)):
+        config = SeeTrekConfig().replace(**overrides)
+        decode, detector = results.get(f"decode N={config.interval}"), results.get(f"detector {config.detector_size}")
+        if decode and detector:
+            found[name] = {"wall_s": decode["wall_s"] + detector["wall_s"], "decode_s": decode["wall_s"],
+                           "detector_s": detector["wall_s"], "detector_size": config.detector_size}
+    return found
+
+
+def _ratio(numerator: dict | None, denominator: dict | None) -> float | None:
+    if not numerator or not denominator or not denominator["wall_s"]:
+        return None
+    return numerator["wall_s"] / denominator["wall_s"]
+
+
+def ratios(results: dict[str, Any], floor: dict[str, Any], interval: int) -> dict[str, float | None]:
+    ref, paper, fast = results.get("reference"), results.get("ours paper"), results.get("ours fast")
+    return {"reference / ours paper": _ratio(ref, paper), "reference / ours fast": _ratio(ref, fast),
+            "ours paper / floor paper": _ratio(paper, floor.get("paper")),
+            "ours fast / floor fast": _ratio(fast, floor.get("fast")),
+            "our scan / raw decode": _ratio(results.get(f"scan N={interval}"), results.get(f"decode N={interval}"))}
+
+
+STAGE_NAMES = {"orb_matching": "orb+match", "essential_pose": "E+pose", "analyze.wait_detector": "analyze.wait_det",
+               "analyze.wait_reader": "analyze.wait_read"}
+
+
+def _stages(row: dict[str, Any]) -> str:
+    return ", ".join(f"{STAGE_NAMES.get(k, k)} {v:.1f}" for k, v in row["stages"].items())
+
+
+def table(results: dict[str, Any], floor: dict[str, Any], agreement: dict[str, Any], runs: int) -> str:
+    header = (f"{'method':<18}{'wall s':>8}{'cpu s':>8}{'RSS MB':>8}{'import':>8}{'kf +-N':>8}{'Jacc.':>7}"
+              f"  per-stage s (median of {runs})")
+    lines = [header, "-" * len(header)]
+    for name, row in results.items():
+        agree = agreement.get(name)
+        kf = f"{agree['matched']}/{agree['of']}" if agree else ""
+        jaccard = f"{agree['mean_jaccard']:.2f}" if agree and agree["mean_jaccard"] is not None else ""
+        note = _stages(row)
+        if "ms_per_frame" in row:
+            note += f"  ({row['ms_per_frame']:.1f} ms/frame)"
+        if row.get("error"):
+            note += f"  ERROR {row['error'][:80]}"
+        imports = f"{row['rss_imports_mb']:.0f}" if row.get("rss_imports_mb") is not None else ""
+        lines.append(f"{name:<18}{row['wall_s']:>8.1f}{row['cpu_s']:>8.1f}{row['peak_rss_mb']:>8.0f}{imports:>8}"
+                     f"{kf:>8}{jaccard:>7}  {note}")
+    for name, row in floor.items():
+        lines.append(f"{'floor ' + name:<18}{row['wall_s']:>8.1f}{'':>8}{'':>8}{'':>8}{'':>8}{'':>7}  decode "
+                     f"{row['decode_s']:.1f} + detector {row['detector_size']} {row['detector_s']:.1f}")
+    return "\n".join(lines)
+
+
+def _check(ok: bool) -> str:
+    return "ok" if ok else "MISS"
+
+
+def targets(results: dict[str, Any], ratio: dict[str, Any], agreement: dict[str, Any], size: tuple[int, int]) -> list[str]:
+    """Issue 4's reach, where this run measured it."""
+    lines = []
+    for key, bound, better in (("reference / ours paper", 4.0, "higher"), ("reference / ours fast", 10.0, "higher"),
+                               ("ours paper / floor paper", 1.2, "lower"), ("ours fast / floor fast", None, None),
+                               ("our scan / raw decode", None, None)):
+        value = ratio.get(key)
+        if value is None:
+            continue
+        verdict = "" if bound is None else (f"  ({_check(value >= bound)} >= {bound:g}x)" if better == "higher"
+                                            else f"  ({_check(value <= bound)} <= {bound:g}x)")
+        lines.append(f"  {key}: {value:.2f}x{verdict}")
+    fast = agreement.get("ours fast")
+    if fast:
+        lines.append(f"  ours fast keyframe agreement: {fast['matched']}/{fast['of']}  ({_check(fast['matched'] >= 6)} >= 6)")
+    limit = 2500 if max(size) > 640 else 1500
+    for name in ("ours paper", "ours fast"):
+        if name in results:
+            rss = results[name]["peak_rss_mb"]
+            lines.append(f"  {name} peak RSS: {rss:.0f} MB  ({_check(rss <= limit)} <= {limit})")
+    return lines
+
+
+def _versions() -> dict[str, str]:
+    found = {"python": platform.python_version(), "machine": platform.machine(), "cpus": str(os.cpu_count())}
+    for name in ("torch", "onnxruntime", "opencv-python", "ultralytics", "av", "kornia"):
+        try:
+            found[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            found[name] = "missing"
+    return found
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"WxH"`` -> ``(H, W)``."""
+    try:
+        width, height = (int(part) for part in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be WxH, e.g. 640x480, got {text!r}") from None
+    if width < 64 or height < 64 or width % 2 or height % 2:
+        raise argparse.ArgumentTypeError(f"size must be even and at least 64x64, got {text!r}")
+    return height, width
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--video", type=Path, help="a video file instead of the rendered walk")
+    parser.add_argument("--size", type=parse_size, default=(480, 640), help="WxH of the rendered walk (640x480)")
+    parser.add_argument("--minutes", type=float, default=2.0, help="length of the rendered walk (2)")
+    parser.add_argument("--runs", type=int, default=3, help="runs of every job; wall times are medians (3)")
+    parser.add_argument("--fast-overrides", type=json.loads, default=FAST_OVERRIDES,
+                        help=f"SeeTrekConfig overrides of the fast profile, as JSON (default {json.dumps(FAST_OVERRIDES)})")
+    parser.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated subset of {','.join(METHODS)}")
+    parser.add_argument("--cache-dir", type=Path,
+                        help="where renders are cached (default $SEETREK_CACHE_DIR/bench, else "
+                             "~/.cache/seetrek_torch/bench); the detector is found as usual")
+    parser.add_argument("--smoke", action="store_true",
+                        help=f"CI mode: {SMOKE_SECONDS:g} s at {SMOKE_SIZE[1]}x{SMOKE_SIZE[0]}, 1 run, every method")
+    parser.add_argument("--json", type=Path, help=f"results file (default {DEFAULT_JSON}; smoke: in the cache dir)")
+    parser.add_argument("--worker", choices=sorted(JOBS), help=argparse.SUPPRESS)
+    parser.add_argument("--spec", type=json.loads, help=argparse.SUPPRESS)
+    parser.add_argument("--worker-out", type=Path, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.worker:
+        return args
+    args.methods = args.methods.split(",")
+    unknown = sorted(set(args.methods) - set(METHODS))
+    if unknown:
+        parser.error(f"unknown method(s) {unknown}; known: {', '.join(METHODS)}")
+    if not isinstance(args.fast_overrides, dict):
+        parser.error("--fast-overrides must be a JSON object of SeeTrekConfig fields")
+    if args.runs < 1 or args.minutes <= 0:
+        parser.error("--runs must be >= 1 and --minutes > 0")
+    if args.video is not None and not args.video.is_file():
+        parser.error(f"--video {args.video}: no such file")
+    args.seconds = args.minutes * 60
+    if args.cache_dir is None:
+        from sequences import cache_dir
+
+        args.cache_dir = cache_dir()
+    if args.smoke:
+        args.seconds, args.size, args.runs = SMOKE_SECONDS, SMOKE_SIZE, 1
+    if args.json is None:
+        args.json = args.cache_dir / "pipeline-smoke.json" if args.smoke else DEFAULT_JSON
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.worker:
+        return worker(args.worker, args.spec, args.worker_out)
+    from seetrek_torch import SeeTrekConfig
+
+    paper = SeeTrekConfig()
+    fast = paper.replace(**args.fast_overrides)  # fails early on an unknown or invalid override
+    print(f"fast profile: {json.dumps(args.fast_overrides)}", file=sys.stderr)
+    started, load_start = time.perf_counter(), os.getloadavg()
+    video = prepare_video(args)
+    jobs = build_jobs(args, video["path"])
+    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in jobs}
+    with tempfile.TemporaryDirectory(prefix="bench-pipeline-") as folder:
+        # their tool as it runs on a machine without a network: no downloads, no settings in the home folder
+        env = {**os.environ, "YOLO_OFFLINE": "True", "YOLO_AUTOINSTALL": "False",
+               "YOLO_CONFIG_DIR": str(Path(folder) / "ultralytics")}
+        for run in range(args.runs):
+            for name, (kind, spec) in jobs.items():
+                runs[name].append(run_job(kind, spec, env, Path(folder)))
+                last = runs[name][-1]
+                print(f"  run {run + 1}/{args.runs} {name}: {last['wall_s']:.1f} s, {last['peak_rss_mb']:.0f} MB, "
+                      f"load {last['load_before']:.1f}", file=sys.stderr)
+    results = {name: summarize(found) for name, found in runs.items()}
+    for found in runs.values():
+        for run in found:
+            for key in PER_FRAME:
+                run.pop(key, None)
+    floor = floors(results, args)
+    ratio = ratios(results, floor, paper.interval)
+    ref = results.get("reference")
+    agreement, as_called = {}, {}
+    if ref and ref.get("keyframes"):
+        for name in ("ours paper", "ours fast"):
+            if name in results:
+                row = results[name]
+                agreement[name] = keyframe_agreement(row["keyframes"], row["keyframe_classes"], ref["keyframes"],
+                                                     ref["keyframe_classes"], paper.interval)
+                as_called[name] = keyframe_agreement(row["keyframes"], row["keyframe_classes"],
+                                                     ref["keyframes_as_called"], ref["keyframe_classes_as_called"],
+                                                     paper.interval)
+    explained = explain_agreement(results, paper.interval, paper.keyframes) if "detections" in (ref or {}) else {}
+    first = next(iter(results.values()))
+    frames, size = first.get("frames"), tuple(video.get("size") or args.size)
+    print(f"\n{Path(video['path']).name}: {frames} frames, {size[1]}x{size[0]}, N={paper.interval}, K={paper.keyframes}, "
+          f"{args.runs} run(s); fast profile {json.dumps(args.fast_overrides)}; load average {load_start[0]:.1f} "
+          f"at the start on {os.cpu_count()} cores")
+    print(table(results, floor, agreement, args.runs))
+    print("\nratios and issue 4 targets:")
+    print("\n".join(targets(results, ratio, agreement, size)))
+    if ref and ref.get("keyframes_as_called") != ref.get("keyframes"):
+        print(f"\nnote: their call site passes the number of detected frames ({ref.get('detected')}) as max_frame, "
+              f"which restricts the reference's keyframes to the first {ref.get('detected')} source frames: "
+              f"{ref.get('keyframes_as_called')} instead of {ref.get('keyframes')}")
+    if explained:
+        print("\nwhy keyframes differ:")
+        on_theirs = explained["vs_reference_keyframes"]
+        print(f"  our Balanced-TopK on the reference's detections: {on_theirs['matched']}/{on_theirs['of']} of the "
+              f"reference's keyframes (the selection rules alone)")
+        for name in ("ours paper", "ours fast"):
+            if name in explained:
+                row = explained[name]
+                same = row["vs_our_selection_on_reference_detections"]
+                print(f"  {name}: class sets equal to Ultralytics' on {100 * row['class_sets_equal_share']:.0f}% of "
+                      f"{row['frames_compared']} frames (mean Jaccard {row['mean_frame_jaccard']:.2f}); keyframes "
+                      f"{same['matched']}/{same['of']} of our rule on their detections (the detectors alone)")
+    total_s = time.perf_counter() - started
+    print(f"\ntotal {total_s:.0f} s, load average {os.getloadavg()[0]:.1f} at the end")
+    document = {
+        "settings": {"runs": args.runs, "smoke": args.smoke, "interval": paper.interval, "keyframes": paper.keyframes,
+                     "fast_overrides": args.fast_overrides, "fast_config": {k: getattr(fast, k) for k in args.fast_overrides},
+                     "methods": args.methods, "laps_per_minute": LAPS_PER_MINUTE},
+        "environment": {**_versions(), "load_average_start": list(load_start), "load_average_end": list(os.getloadavg())},
+        "video": video,
+        "results": results,
+        "floor": floor,
+        "ratios": ratio,
+        "agreement": agreement,
+        "agreement_with_as_called": as_called,
+        "agreement_explained": explained,
+        "runs": runs,
+        "total_s": total_s,
+    }
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(document, indent=1) + "\n")
+    print(f"wrote {args.json}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

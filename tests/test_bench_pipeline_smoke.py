@@ -1,0 +1,74 @@
+"""CI's smoke run of the pipeline benchmark: a 3-second 320x240 walk, one run of every method."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("cv2")
+pytest.importorskip("ultralytics")
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_pipeline_benchmark_smoke_run(tmp_path, built_detector):
+    results = tmp_path / "pipeline.json"
+    # the render goes to its own cache dir; SEETREK_CACHE_DIR stays as it is, so the built detector is found
+    command = [sys.executable, "benchmarks/bench_pipeline.py", "--smoke", "--cache-dir", str(tmp_path / "cache"),
+               "--json", str(results)]
+    run = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "reference / ours paper" in run.stdout
+    data = json.loads(results.read_text())
+    assert set(data) >= {"settings", "environment", "video", "results", "floor", "ratios", "agreement", "runs", "total_s"}
+    rows = data["results"]
+    assert {"reference", "ours paper", "ours fast"} <= set(rows)
+    for kind in ("decode", "scan", "detector"):
+        assert any(name.startswith(kind) for name in rows), kind
+    for name, row in rows.items():
+        assert row["wall_s"] > 0 and row["peak_rss_mb"] > 0 and row["stages"] is not None, name
+        assert len(data["runs"][name]) == 1
+    reference = rows["reference"]
+    assert reference["error"] is None and reference["frames"] == 90 and reference["sampled"] == 23
+    assert len(reference["keyframes"]) == 8 and len(reference["keyframe_classes"]) == 8
+    assert {"decode", "orb_matching", "essential_pose", "yolo", "selection"} <= set(reference["stages"])
+    for name in ("ours paper", "ours fast"):
+        assert len(rows[name]["keyframes"]) == 8 and rows[name]["outputs"]["keyframes"][0] == 8
+        assert {"setup", "analyze", "encode"} <= set(rows[name]["stages"])
+        agreement = data["agreement"][name]
+        assert agreement["of"] == 8 and 0 <= agreement["matched"] <= 8
+    assert set(data["floor"]) == {"paper", "fast"}
+    assert all(value is not None and value > 0 for value in data["ratios"].values())
+    assert len(list((tmp_path / "cache").glob("walk-*/video.mp4"))) == 1
+
+
+def _bench():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import bench_pipeline
+    finally:
+        sys.path.pop(0)
+    return bench_pipeline
+
+
+def test_authors_selection_keeps_their_quirks():
+    select = _bench().authors_selection
+    # frame 32 has the most detections; its own segment scores it against the whole pool and takes it again
+    counts = [(4 * i, ["cup"] if i % 2 else ["chair", "tv"]) for i in range(10)]
+    counts[8] = (32, ["person"] * 4)
+    assert select(counts, 30.0, 36, num_segments=3) == [0, 32, 32]
+    # frames past max_frame are left out (their call site passes the number of detected frames); on equal
+    # scores the earliest frame wins, here the richest one again
+    assert select(counts, 30.0, 20, num_segments=3) == [0, 0, 12]
+    # fewer frames in range than keyframes: evenly spaced over every detected frame, as np.linspace(dtype=int)
+    assert select(counts, 30.0, 4, num_segments=4) == [0, 12, 24, 36]
+
+
+def test_keyframe_agreement_matches_one_to_one():
+    found = _bench().keyframe_agreement([0, 8, 50], [["tv"], [], ["cup", "tv"]], [4, 4, 52],
+                                        [["tv", "cup"], ["tv", "cup"], ["cup"]], tolerance=4)
+    assert found["matched"] == 2 and found["reference_distinct"] == 2
+    assert [(pair["ours"], pair["reference"]) for pair in found["pairs"]] == [(0, 4), (50, 52)]
+    assert found["mean_jaccard"] == 0.5
