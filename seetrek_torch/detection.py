@@ -257,6 +257,9 @@ class Detector:
         import onnxruntime as ort
 
         options = ort.SessionOptions()
+        # the CPU arena keeps the largest batch's activations for the session's life (hundreds of MB
+        # at batch 8, 640x480); plain allocations return them
+        options.enable_cpu_mem_arena = False
         if self.threads is not None:
             options.intra_op_num_threads = self.threads
         try:
