@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import warnings
 from functools import lru_cache
 from pathlib import Path
@@ -16,6 +15,7 @@ import torch
 
 from .config import SeeTrekConfig
 from .errors import InputError, SeeTrekError
+from .records import write_atomically
 from .results import ANALYSIS_VERSION, SeeTrekResult, VideoAnalysis
 from .video import open_video
 
@@ -125,16 +125,7 @@ class AnalysisCache:
         """Write ``analysis`` atomically; returns the entry file."""
         key = self.key(video, config)
         path = self._file(key)
-        text = json.dumps({"key": key, "analysis": analysis.to_dict()})
-        handle = tempfile.NamedTemporaryFile("w", dir=self.directory, prefix=".tmp-", suffix=".json",
-                                             delete=False, encoding="utf-8")
-        try:
-            with handle:
-                handle.write(text)
-            os.replace(handle.name, path)
-        except BaseException:
-            os.unlink(handle.name)
-            raise
+        write_atomically(path, json.dumps({"key": key, "analysis": analysis.to_dict()}).encode("utf-8"))
         return path
 
 

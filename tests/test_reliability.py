@@ -283,10 +283,10 @@ if __name__ == "__main__":
 """
 
 KILL_IN_CACHE_WRITE = """
-import seetrek_torch.cache as cache
+import seetrek_torch.records as atomic_writes  # the cache writes its entries through records.write_atomically
 
 class KillingOs:
-    '''The cache module's os: its first rename (an entry written, not yet in place) kills the worker.'''
+    '''The atomic writer's os: its first rename (an entry written, not yet in place) kills the worker.'''
     def __getattr__(self, name):
         return getattr(os, name)
     def replace(self, source, target):
@@ -296,7 +296,7 @@ class KillingOs:
             os.kill(os.getpid(), signal.SIGKILL)
         os.replace(source, target)
 
-cache.os = KillingOs()
+atomic_writes.os = KillingOs()
 """
 
 STALL = """
