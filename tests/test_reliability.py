@@ -220,7 +220,9 @@ def stalling_decoder(monkeypatch):
             yield frame
 
     monkeypatch.setattr(video_module._PyAVVideo, "_decode", stalling)
-    monkeypatch.setenv(DECODE_TIMEOUT_ENV, "1")
+    # 3 s, not less: on a loaded machine a healthy worker's first frame (decoder open, detector session)
+    # can take over a second, and the healthy video must not be abandoned with the stalled one
+    monkeypatch.setenv(DECODE_TIMEOUT_ENV, "3")
     yield
     release.set()
 
@@ -235,7 +237,7 @@ def stall_video(room_frames, tmp_path_factory) -> Path:
 def test_watchdog_abandons_a_stalled_decoder(stalling_decoder, stall_video):
     source = open_video(stall_video)  # the first frame decodes
     start = time.perf_counter()
-    with pytest.raises(VideoReadError, match="no progress for 1 s"):
+    with pytest.raises(VideoReadError, match="no progress for 3 s"):
         list(source.iter_sampled(4))
     assert time.perf_counter() - start < 5
     assert stalled_decoders() >= 1
@@ -265,7 +267,7 @@ def test_watchdog_in_the_dataloader_path(built_detector, stalling_decoder, stall
     assert time.perf_counter() - start < TIME_BOUND
     assert batch.info.names == ["walk.mp4"] and len(batch) == 1
     (skipped,) = batch.info.skipped
-    assert skipped.name == "stall.mp4" and "no progress for 1 s" in skipped.error
+    assert skipped.name == "stall.mp4" and "no progress for 3 s" in skipped.error
 
 
 # --------------------------------------------------------------------------- faults, in a driver process
