@@ -36,6 +36,7 @@ JSON keeps every run and the load average around it.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import platform
@@ -58,7 +59,7 @@ LAPS_PER_MINUTE = 2.0
 SMOKE_SECONDS, SMOKE_SIZE = 3.0, (240, 320)
 METHODS = ("reference", "paper", "fast", "floor")
 READ_AHEAD = 64  # sampled frames decoded before the detector floor times them
-PER_FRAME = ("detections", "class_sets")  # per-frame results: kept for the first run only
+PER_FRAME = ("detections", "class_sets")  # per-frame results: only for explain_agreement, not in the JSON
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -410,7 +411,7 @@ def summarize(runs: list[dict[str, Any]]) -> dict[str, Any]:
     summary = {"wall_s": statistics.median(run["wall_s"] for run in runs),
                "cpu_s": statistics.median(run["cpu_s"] for run in runs),
                "peak_rss_mb": max(run["peak_rss_mb"] for run in runs), "stages": stages,
-               "wall_runs": [run["wall_s"] for run in runs]}
+               "wall_runs": [run["wall_s"] for run in runs], "peak_rss_runs": [run["peak_rss_mb"] for run in runs]}
     for key in ("frames", "sampled", "detected", "error", "keyframes", "keyframe_classes", "keyframes_as_called",
                 "keyframe_classes_as_called", "outputs", "config", "untimed_decode_s", "rss_imports_mb",
                 *PER_FRAME):
@@ -537,6 +538,17 @@ def targets(results: dict[str, Any], ratio: dict[str, Any], agreement: dict[str,
     return lines
 
 
+def source_state() -> dict[str, str]:
+    """The commit and a hash of the library's sources: jobs import whatever is on disk when they start, and the
+    library may be edited while a long run goes on."""
+    root = HERE.parent
+    digest = hashlib.sha256()
+    for path in sorted((root / "seetrek_torch").glob("*.py")):
+        digest.update(path.name.encode() + b"\0" + path.read_bytes())
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True)
+    return {"commit": head.stdout.strip() or "unknown", "sources_sha256": digest.hexdigest()[:16]}
+
+
 def _versions() -> dict[str, str]:
     found = {"python": platform.python_version(), "machine": platform.machine(), "cpus": str(os.cpu_count())}
     for name in ("torch", "onnxruntime", "opencv-python", "ultralytics", "av", "kornia"):
@@ -610,7 +622,7 @@ def main(argv: list[str] | None = None) -> int:
     paper = SeeTrekConfig()
     fast = paper.replace(**args.fast_overrides)  # fails early on an unknown or invalid override
     print(f"fast profile: {json.dumps(args.fast_overrides)}", file=sys.stderr)
-    started, load_start = time.perf_counter(), os.getloadavg()
+    started, load_start, source_start = time.perf_counter(), os.getloadavg(), source_state()
     video = prepare_video(args)
     jobs = build_jobs(args, video["path"])
     runs: dict[str, list[dict[str, Any]]] = {name: [] for name in jobs}
@@ -625,10 +637,6 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  run {run + 1}/{args.runs} {name}: {last['wall_s']:.1f} s, {last['peak_rss_mb']:.0f} MB, "
                       f"load {last['load_before']:.1f}", file=sys.stderr)
     results = {name: summarize(found) for name, found in runs.items()}
-    for found in runs.values():
-        for run in found:
-            for key in PER_FRAME:
-                run.pop(key, None)
     floor = floors(results, args)
     ratio = ratios(results, floor, paper.interval)
     ref = results.get("reference")
@@ -643,6 +651,9 @@ def main(argv: list[str] | None = None) -> int:
                                                      ref["keyframes_as_called"], ref["keyframe_classes_as_called"],
                                                      paper.interval)
     explained = explain_agreement(results, paper.interval, paper.keyframes) if "detections" in (ref or {}) else {}
+    for row in [*results.values(), *(run for found in runs.values() for run in found)]:
+        for key in PER_FRAME:
+            row.pop(key, None)
     first = next(iter(results.values()))
     frames, size = first.get("frames"), tuple(video.get("size") or args.size)
     print(f"\n{Path(video['path']).name}: {frames} frames, {size[1]}x{size[0]}, N={paper.interval}, K={paper.keyframes}, "
@@ -667,13 +678,18 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  {name}: class sets equal to Ultralytics' on {100 * row['class_sets_equal_share']:.0f}% of "
                       f"{row['frames_compared']} frames (mean Jaccard {row['mean_frame_jaccard']:.2f}); keyframes "
                       f"{same['matched']}/{same['of']} of our rule on their detections (the detectors alone)")
+    source_end = source_state()
+    if source_end["sources_sha256"] != source_start["sources_sha256"]:
+        print(f"\nWARNING: seetrek_torch/ changed during the run ({source_start} -> {source_end}): jobs measured "
+              "different code")
     total_s = time.perf_counter() - started
     print(f"\ntotal {total_s:.0f} s, load average {os.getloadavg()[0]:.1f} at the end")
     document = {
         "settings": {"runs": args.runs, "smoke": args.smoke, "interval": paper.interval, "keyframes": paper.keyframes,
                      "fast_overrides": args.fast_overrides, "fast_config": {k: getattr(fast, k) for k in args.fast_overrides},
                      "methods": args.methods, "laps_per_minute": LAPS_PER_MINUTE},
-        "environment": {**_versions(), "load_average_start": list(load_start), "load_average_end": list(os.getloadavg())},
+        "environment": {**_versions(), "load_average_start": list(load_start), "load_average_end": list(os.getloadavg()),
+                        "source_start": source_start, "source_end": source_end},
         "video": video,
         "results": results,
         "floor": floor,
