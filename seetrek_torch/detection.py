@@ -204,7 +204,6 @@ class _Runtime:
     names: dict
     end2end: Optional[bool]
     square: bool
-    static_batch: bool
 
 
 class Detector:
@@ -257,9 +256,9 @@ class Detector:
         import onnxruntime as ort
 
         options = ort.SessionOptions()
-        # the CPU arena keeps the largest batch's activations for the session's life (hundreds of MB
-        # at batch 8, 640x480); plain allocations return them
-        options.enable_cpu_mem_arena = False
+        # idle intra-op threads sleep instead of spinning: the detector shares the cores with decoding
+        # and odometry, which the spinning would slow down
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         if self.threads is not None:
             options.intra_op_num_threads = self.threads
         try:
@@ -269,7 +268,7 @@ class Detector:
         inputs = session.get_inputs()
         if len(inputs) != 1 or len(inputs[0].shape) != 4:
             raise DetectorError(f"detector {self.path} must take one (B, 3, H, W) input")
-        batch, _, height, width = inputs[0].shape
+        _, _, height, width = inputs[0].shape
         square = isinstance(height, int) or isinstance(width, int)
         if square and (height, width) != (self.size, self.size):
             raise DetectorError(f"detector {self.path} has a static {height}x{width} input; use size={height}")
@@ -280,7 +279,6 @@ class Detector:
             names=class_names_from_metadata(metadata),
             end2end={"True": True, "False": False}.get(metadata.get("end2end")),
             square=square,
-            static_batch=isinstance(batch, int),
         )
 
     @property
@@ -299,9 +297,9 @@ class Detector:
 
     def _forward(self, batch: torch.Tensor) -> torch.Tensor:
         runtime = self._runtime
-        # A model exported with a static batch runs frame by frame.
-        chunks = batch.split(1) if runtime.static_batch else (batch,)
-        feeds = ({runtime.input_name: chunk.contiguous().cpu().numpy()} for chunk in chunks)
+        # Frame by frame: on this CPU a batch of one costs no more per frame than a batch of eight, and
+        # the session's memory arena then holds one frame's activations instead of eight frames'.
+        feeds = ({runtime.input_name: frame.contiguous().cpu().numpy()} for frame in batch.split(1))
         return torch.cat([torch.from_numpy(runtime.session.run(None, feed)[0]) for feed in feeds])
 
     @torch.inference_mode()
