@@ -30,9 +30,14 @@ def odometry_size(height: int, width: int, max_width: int) -> tuple[int, int]:
 
 
 def grey_frames(frames: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """uint8 RGB (B, 3, H, W) -> float grey (B, 1, h, w) in [0, 1] (BT.601 luma, area-averaged)."""
-    weights = torch.tensor([0.299, 0.587, 0.114]).view(1, 3, 1, 1)
-    grey = (frames.float() * weights).sum(1, keepdim=True) / 255.0
+    """uint8 RGB (B, 3, H, W) -> float grey (B, 1, h, w) in [0, 1] (BT.601 luma, antialiased resize).
+
+    The luma is summed in float before resizing: resizing the uint8 frames first is faster but its
+    rounding to whole grey levels costs keypoint precision (rotation misfits up to 3x larger on a pan).
+    """
+    red, green, blue = frames.unbind(1)
+    grey = red.float().mul_(0.299 / 255.0)
+    grey = grey.add_(green.float(), alpha=0.587 / 255.0).add_(blue.float(), alpha=0.114 / 255.0).unsqueeze(1)
     if tuple(grey.shape[-2:]) != tuple(size):
         grey = F.interpolate(grey, size=size, mode="bilinear", antialias=True, align_corners=False)
     return grey

@@ -14,12 +14,17 @@ __all__ = ["BinaryFeatures", "harris_response", "detect_corners", "describe", "b
 
 
 def _box_sum(x: torch.Tensor, radius: int) -> torch.Tensor:
-    """Sum over a (2r+1)^2 window with zero padding; shifted adds beat CPU pooling and conv here."""
-    h, w = x.shape[-2:]
-    padded = F.pad(x, (radius, radius, 0, 0))
-    rows = sum(padded[..., :, i : i + w] for i in range(2 * radius + 1))
-    padded = F.pad(rows, (0, 0, radius, radius))
-    return sum(padded[..., i : i + h, :] for i in range(2 * radius + 1))
+    """Sum over a (2r+1)^2 window with zero padding: in-place shifted adds, which beat CPU pooling,
+    convolution and padded copies here."""
+    rows = x.clone()
+    for i in range(1, radius + 1):
+        rows[..., :, i:] += x[..., :, :-i]
+        rows[..., :, :-i] += x[..., :, i:]
+    total = rows.clone()
+    for i in range(1, radius + 1):
+        total[..., i:, :] += rows[..., :-i, :]
+        total[..., :-i, :] += rows[..., i:, :]
+    return total
 
 
 def harris_response(grey: torch.Tensor, k: float = 0.04, radius: int = 2) -> torch.Tensor:
@@ -37,7 +42,8 @@ def harris_response(grey: torch.Tensor, k: float = 0.04, radius: int = 2) -> tor
     gy = F.pad(grey[..., 2:, :] - grey[..., :-2, :], (0, 0, 1, 1))
     tensor = _box_sum(torch.cat([gx * gx, gy * gy, gx * gy], dim=1), radius)
     a, b, c = tensor.unbind(dim=1)
-    return (a * b - c * c - k * (a + b) ** 2).unsqueeze(1)
+    trace = a + b
+    return (a * b).sub_(c * c).sub_(trace.mul_(trace).mul_(k)).unsqueeze(1)
 
 
 def detect_corners(
@@ -140,11 +146,13 @@ def describe(smoothed: torch.Tensor, keypoints: torch.Tensor, angles: torch.Tens
     """Oriented BRIEF descriptors as +-1 floats, so L2 matchers are exact Hamming matchers.
 
     Test points are looked up at whole pixels of the blurred image with the pattern rotated to the
-    nearest of the precomputed angles, as ORB does: a gather costs a tenth of bilinear sampling.
+    nearest of the precomputed angles, as ORB does: a gather costs a tenth of bilinear sampling. The
+    image is edge-padded by the pattern's reach, so test points of keypoints near the border stay on
+    their own row; frames are described one at a time so the (N, 2 D) index stays in cache.
 
     Args:
         smoothed: (B, 1, H, W) blurred grey image.
-        keypoints: (B, N, 2) x, y pixels, at least the pattern radius away from the border.
+        keypoints: (B, N, 2) x, y pixels inside the image.
         angles: (B, N) radians.
         patterns: (A, D, 2, 2) offsets from :func:`rotated_patterns`.
 
@@ -153,14 +161,19 @@ def describe(smoothed: torch.Tensor, keypoints: torch.Tensor, angles: torch.Tens
     """
     bsz, n = keypoints.shape[:2]
     h, w = smoothed.shape[-2:]
-    bins = patterns.shape[0]
-    table = (patterns[..., 1] * w + patterns[..., 0]).flatten(1)
+    bins, bits = patterns.shape[:2]
+    margin = int(patterns.abs().max())
+    flat = F.pad(smoothed, (margin,) * 4, mode="replicate").flatten(1)
+    stride = w + 2 * margin
+    table = (patterns[..., 1] * stride + patterns[..., 0]).flatten(1)
     which = torch.round(angles * (bins / (2 * math.pi))).long() % bins
     centre = keypoints.round().long()
-    base = centre[..., 1].clamp(0, h - 1) * w + centre[..., 0].clamp(0, w - 1)
-    index = (base[..., None] + table[which]).clamp(0, h * w - 1)
-    values = smoothed.flatten(1).gather(1, index.flatten(1)).reshape(bsz, n, -1, 2)
-    return torch.where(values[..., 0] < values[..., 1], 1.0, -1.0)
+    base = (centre[..., 1].clamp(0, h - 1) + margin) * stride + centre[..., 0].clamp(0, w - 1) + margin
+    descriptors = torch.empty(bsz, n, bits)
+    for b in range(bsz):
+        values = flat[b].take(table[which[b]].add_(base[b, :, None])).view(n, bits, 2)
+        descriptors[b] = values[..., 0] < values[..., 1]
+    return descriptors.mul_(2).sub_(1)
 
 
 class BinaryFeatures(torch.nn.Module):
