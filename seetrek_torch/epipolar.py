@@ -1,5 +1,5 @@
-"""Two-view geometry for odometry: batched 5-point RANSAC with a least-squares polish, rotation-only
-fits, cheirality and triangulated depths."""
+"""Two-view geometry for odometry: batched 5-point RANSAC with a least-squares refit, rotation-only
+fits, cheirality and triangulated depths (the Gauss-Newton polish is in :mod:`.pose_refinement`)."""
 
 from __future__ import annotations
 
@@ -18,9 +18,6 @@ __all__ = [
     "rotation_residual_px",
     "pose_from_essential",
     "triangulate_depths",
-    "refine_pose",
-    "refine_pnp",
-    "sampson_inliers",
 ]
 
 
@@ -119,7 +116,10 @@ def rotation_ransac(
     Returns:
         rotation (3, 3) and residuals (P,) in pixels.
     """
-    samples = torch.rand(hypotheses, b1.shape[0], generator=generator).argsort(dim=1)[:, :2]
+    # two distinct indices per hypothesis: the second is drawn from the others
+    first = torch.randint(b1.shape[0], (hypotheses,), generator=generator)
+    second = torch.randint(b1.shape[0] - 1, (hypotheses,), generator=generator)
+    samples = torch.stack([first, second + (second >= first).long()], dim=1)
     candidates = rotation_from_bearings(b1[samples], b2[samples])
     support = (rotation_residual_px(candidates, b1, b2, focal) < threshold_px).sum(dim=1)
     best = candidates[support.argmax()]
@@ -180,131 +180,3 @@ def triangulate_depths(
     z2 = (point1 @ rotation.T + translation)[:, 2]
     nan = torch.full_like(z1, float("nan"))
     return torch.where(valid & (z1 > 0), z1, nan), torch.where(valid & (z2 > 0), z2, nan)
-
-
-def _skew(v: torch.Tensor) -> torch.Tensor:
-    """(..., 3) -> (..., 3, 3) cross-product matrices."""
-    zero = torch.zeros_like(v[..., 0])
-    x, y, z = v.unbind(-1)
-    return torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(*v.shape[:-1], 3, 3)
-
-
-def _so3_exp(w: torch.Tensor) -> torch.Tensor:
-    """Rodrigues' formula, (..., 3) -> (..., 3, 3); exact near zero."""
-    theta = w.norm(dim=-1, keepdim=True)[..., None]
-    k = _skew(w)
-    small = theta < 1e-8
-    safe = torch.where(small, torch.ones_like(theta), theta)
-    a = torch.where(small, 1 - theta**2 / 6, torch.sin(safe) / safe)
-    b = torch.where(small, 0.5 - theta**2 / 24, (1 - torch.cos(safe)) / safe**2)
-    return torch.eye(3, dtype=w.dtype) + a * k + b * (k @ k)
-
-
-def _sampson(rotation: torch.Tensor, direction: torch.Tensor, h1: torch.Tensor, h2: torch.Tensor) -> torch.Tensor:
-    """Signed Sampson residuals (..., P) of poses (..., 3, 3), (..., 3) on homogeneous points (P, 3)."""
-    e = _skew(direction) @ rotation
-    line2 = h1 @ e.transpose(-1, -2)  # E x1
-    line1 = h2 @ e  # E^T x2
-    numerator = (h2 * line2).sum(-1)
-    return numerator / (line2[..., :2].square().sum(-1) + line1[..., :2].square().sum(-1)).sqrt().clamp(min=1e-15)
-
-
-def refine_pose(
-    rotation: torch.Tensor, direction: torch.Tensor, n1: torch.Tensor, n2: torch.Tensor, iterations: int = 5
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Gauss-Newton polish of a relative pose on inliers, minimising the Sampson error.
-
-    The pose has five degrees of freedom: a rotation increment and a tangent step of the unit
-    translation. Jacobians are central differences, all evaluated in one batched call.
-
-    Args:
-        rotation: (3, 3); direction: (3,) unit, with ``X2 = R X1 + t``.
-        n1, n2: (P, 2) normalised inlier coordinates.
-
-    Returns:
-        the refined rotation (3, 3) and unit direction (3,).
-    """
-    h1 = torch.cat([n1.double(), torch.ones_like(n1[:, :1], dtype=torch.float64)], 1)
-    h2 = torch.cat([n2.double(), torch.ones_like(n2[:, :1], dtype=torch.float64)], 1)
-    r, t = rotation.double(), direction.double()
-    eps = 1e-6
-    steps = torch.cat([torch.eye(5, dtype=torch.float64), -torch.eye(5, dtype=torch.float64)]) * eps
-    for _ in range(iterations):
-        basis = torch.linalg.svd(t[None]).Vh[1:].T  # (3, 2), orthogonal to t
-
-        def perturbed(delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            new_r = _so3_exp(delta[..., :3]) @ r
-            new_t = t + delta[..., 3:] @ basis.T
-            return new_r, new_t / new_t.norm(dim=-1, keepdim=True)
-
-        residual = _sampson(r, t, h1, h2)
-        around = _sampson(*perturbed(steps), h1, h2)
-        jacobian = ((around[:5] - around[5:]) / (2 * eps)).T  # (P, 5)
-        # Cauchy weights keep a few bad inliers from steering the polish
-        scale = residual.abs().median().clamp(min=1e-12) * 2
-        w = 1 / (1 + (residual / scale) ** 2)
-        jw = jacobian * w[:, None]
-        delta = torch.linalg.lstsq(jw.T @ jacobian + 1e-12 * torch.eye(5, dtype=torch.float64), -(jw.T @ residual)).solution
-        if not torch.isfinite(delta).all():
-            break
-        new_r, new_t = perturbed(delta)
-        if (_sampson(new_r, new_t, h1, h2).square() * w).sum() >= (residual.square() * w).sum():
-            break
-        r, t = new_r, new_t
-    return r, t
-
-
-def _reprojection(rotation: torch.Tensor, translation: torch.Tensor, points: torch.Tensor, n2: torch.Tensor):
-    """Residuals (P, 2) of ``pi(R X + t) - x2`` and the camera-frame points (P, 3)."""
-    p = points @ rotation.T + translation
-    return p[:, :2] / p[:, 2:].clamp(min=1e-9) - n2, p
-
-
-def refine_pnp(
-    rotation: torch.Tensor, translation: torch.Tensor, points: torch.Tensor, n2: torch.Tensor, iterations: int = 8
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Gauss-Newton pose from known 3D points: minimises the robust reprojection error.
-
-    Args:
-        rotation: (3, 3), translation: (3,): the initial ``X2 = R X + t``.
-        points: (P, 3) points in camera 1; n2: (P, 2) their normalised observations in camera 2.
-
-    Returns:
-        rotation (3, 3), translation (3,) and the final residual norms (P,) in normalised units.
-    """
-    r, t = rotation.double(), translation.double()
-    x, n2 = points.double(), n2.double()
-    for _ in range(iterations):
-        residual, p = _reprojection(r, t, x, n2)
-        z = p[:, 2].clamp(min=1e-9)
-        # d pi / d p, (P, 2, 3); a left rotation increment moves p by -[R X]_x w
-        d_pi = torch.zeros(p.shape[0], 2, 3, dtype=torch.float64)
-        d_pi[:, 0, 0] = d_pi[:, 1, 1] = 1 / z
-        d_pi[:, :, 2] = -p[:, :2] / z[:, None] ** 2
-        jacobian = torch.cat([d_pi @ -_skew(p - t), d_pi], dim=2).reshape(-1, 6)
-        norms = residual.norm(dim=1)
-        scale = norms.median().clamp(min=1e-9) * 2
-        w = (1 / (1 + (norms / scale) ** 2)).repeat_interleave(2)
-        flat = residual.reshape(-1)
-        jw = jacobian * w[:, None]
-        delta = torch.linalg.lstsq(jw.T @ jacobian + 1e-12 * torch.eye(6, dtype=torch.float64), -(jw.T @ flat)).solution
-        if not torch.isfinite(delta).all():
-            break
-        new_r, new_t = _so3_exp(delta[:3]) @ r, t + delta[3:]
-        new_residual, _ = _reprojection(new_r, new_t, x, n2)
-        if (new_residual.reshape(-1).square() * w).sum() >= (flat.square() * w).sum():
-            break
-        r, t = new_r, new_t
-        if float(delta.norm()) < 1e-7:  # converged far below pixel level
-            break
-    return r, t, _reprojection(r, t, x, n2)[0].norm(dim=1)
-
-
-def sampson_inliers(
-    rotation: torch.Tensor, translation: torch.Tensor, n1: torch.Tensor, n2: torch.Tensor, threshold: float
-) -> torch.Tensor:
-    """(P,) bool: correspondences within ``threshold`` (normalised units) of the pose's epipolar geometry."""
-    h1 = torch.cat([n1.double(), torch.ones_like(n1[:, :1], dtype=torch.float64)], 1)
-    h2 = torch.cat([n2.double(), torch.ones_like(n2[:, :1], dtype=torch.float64)], 1)
-    direction = translation.double() / translation.double().norm().clamp(min=1e-15)
-    return _sampson(rotation.double(), direction, h1, h2).abs() <= threshold

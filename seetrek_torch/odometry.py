@@ -8,15 +8,8 @@ from typing import Any, Optional
 
 import torch
 
-from .epipolar import (
-    essential_ransac,
-    pose_from_essential,
-    refine_pnp,
-    refine_pose,
-    rotation_ransac,
-    sampson_inliers,
-    triangulate_depths,
-)
+from .epipolar import essential_ransac, pose_from_essential, rotation_ransac, triangulate_depths
+from .pose_refinement import refine_pnp, refine_pose, sampson_inliers
 
 __all__ = ["StepStatus", "match_features", "Odometry", "SCALES"]
 
@@ -32,20 +25,14 @@ class StepStatus(enum.IntEnum):
     FIRST = 3  # the first frame defines the world
 
 
-def _nearest_two(similarity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Per row: the largest and second-largest similarity and the column of the largest."""
-    best, index = similarity.max(dim=1)
-    second = similarity.scatter(1, index[:, None], float("-inf")).max(dim=1).values
-    return best, second, index
-
-
 def match_features(desc1: torch.Tensor, desc2: torch.Tensor, ratio: float, max_hamming: float) -> torch.Tensor:
     """Mutual nearest neighbours passing Lowe's ratio test both ways and a Hamming bound.
 
     The matches of Kornia's ``match_smnn`` (tested against it), computed from one bfloat16 product:
     for +-1 descriptors the dot products are even integers of at most D = 256 in size, exact in bfloat16,
     and ``|a - b|^2 = 2 D - 2 a.b``. Kornia's matcher sorts full distance rows with ``topk`` and costs
-    ~15 ms for 700 x 700 descriptors here; two max passes over a bfloat16 product cost ~2 ms.
+    ~15 ms for 700 x 700 descriptors here; max passes over the product, with the best entries masked
+    in place for the second best, cost ~2 ms.
 
     Args:
         desc1: (N1, D) +-1 descriptors; desc2: (N2, D).
@@ -59,14 +46,19 @@ def match_features(desc1: torch.Tensor, desc2: torch.Tensor, ratio: float, max_h
         return torch.zeros(0, 2, dtype=torch.long)
     dim = desc1.shape[1]
     similarity = (desc1.bfloat16() @ desc2.bfloat16().T).float()
-    best1, second1, nearest2 = _nearest_two(similarity)
-    best2, second2, nearest1 = _nearest_two(similarity.T)
+    rows, cols = torch.arange(desc1.shape[0]), torch.arange(desc2.shape[0])
+    best1, nearest2 = similarity.max(dim=1)
+    best2, nearest1 = similarity.max(dim=0)
+    similarity[rows, nearest2] = float("-inf")
+    second1 = similarity.amax(dim=1)
+    similarity[rows, nearest2] = best1
+    similarity[nearest1, cols] = float("-inf")
+    second2 = similarity.amax(dim=0)
 
     def passes(best: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
         # ratio test on distances, squared on both sides: d_best^2 <= ratio^2 d_second^2
         return (dim - best) <= ratio**2 * (dim - second)
 
-    rows = torch.arange(desc1.shape[0])
     keep = (nearest1[nearest2] == rows) & passes(best1, second1) & passes(best2, second2)[nearest2]
     keep &= (dim - best1) / 2 <= max_hamming * dim  # Hamming distance = (D - a.b) / 2
     return torch.stack([rows[keep], nearest2[keep]], dim=1)
@@ -91,8 +83,11 @@ class Odometry:
     - if the keyframe has points of known depth, the pose comes from them (robust Gauss-Newton PnP,
       started from the last pose and from no motion, the better kept); they fix the scale and
       resolve the rotation/translation ambiguity of near-planar views;
-    - else, if a pure rotation explains the matches (median misfit below ``min_parallax_px``), only
-      the rotation is taken and the centre holds, so a static camera or a pan does not drift;
+    - else, if a pure rotation explains the matches, only the rotation is taken and the centre holds,
+      so a static camera or a pan does not drift. "Explains" means a median misfit below
+      ``keyframe_parallax_px`` with ``scale="relative"``, where the two-view pose seeds the depths of
+      all later PnP steps and must not come from a baseline too short to fix the translation, and
+      below ``min_parallax_px`` with ``scale="unit"``, where each step stands alone;
     - else the essential matrix (5-point RANSAC, cheirality) gives the motion, at the length of the
       last step (``scale="relative"``) or unit length (``scale="unit"``, the paper's choice).
 
@@ -189,7 +184,7 @@ class Odometry:
             tracked = self._pnp_step(pairs, b1, b2, known, rekey, keypoints, descriptors)
             if tracked is not None:
                 return tracked
-        if parallax < c["min_parallax_px"]:
+        if parallax < c["keyframe_parallax_px" if c["scale"] == "relative" else "min_parallax_px"]:
             return self._rotation_step(rotation, rekey, keypoints, descriptors)
         return self._essential_step(pairs, b1, b2, keypoints, descriptors)
 
