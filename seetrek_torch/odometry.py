@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from typing import Any, Optional
 
 import torch
+import torch.nn.functional as F
 
 from .epipolar import essential_ransac, pose_from_essential, rotation_ransac, triangulate_depths
 from .pose_refinement import refine_pnp, refine_pose, sampson_inliers
@@ -45,7 +46,14 @@ def match_features(desc1: torch.Tensor, desc2: torch.Tensor, ratio: float, max_h
     if desc1.shape[0] < 2 or desc2.shape[0] < 2:
         return torch.zeros(0, 2, dtype=torch.long)
     dim = desc1.shape[1]
-    similarity = (desc1.bfloat16() @ desc2.bfloat16().T).float()
+    # oneDNN compiles and caches a bfloat16 kernel per matrix shape (~1 MB each, 1 GB over a video whose
+    # keypoint counts vary); padding to a multiple of 128 rows keeps the shapes few, and padding rows
+    # do not change the other entries of the product
+    n1, n2 = desc1.shape[0], desc2.shape[0]
+    size = -(-max(n1, n2) // 128) * 128
+    padded1 = F.pad(desc1.bfloat16(), (0, 0, 0, size - n1))
+    padded2 = F.pad(desc2.bfloat16(), (0, 0, 0, size - n2))
+    similarity = (padded1 @ padded2.T)[:n1, :n2].float()
     rows, cols = torch.arange(desc1.shape[0]), torch.arange(desc2.shape[0])
     best1, nearest2 = similarity.max(dim=1)
     best2, nearest1 = similarity.max(dim=0)
