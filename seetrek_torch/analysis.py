@@ -11,15 +11,18 @@ from typing import Optional
 import torch
 import torch.nn.functional as F
 
+from .allocator import limit_malloc_arenas, release_free_memory
 from .config import SeeTrekConfig
 from .errors import VideoReadError
 from .features import BinaryFeatures
 from .intrinsics import parse_intrinsics, scale_intrinsics
 from .odometry import Odometry
-from .pipeline import prefetch, torch_threads
+from .pipeline import available_cores, prefetch, torch_threads
 from .results import VideoAnalysis
 
 __all__ = ["odometry_size", "grey_frames", "CameraTracker", "track_camera", "analyze_source"]
+
+_TRIM_EVERY = 8  # chunks between heap trims: bounds the free holes at ~40 MB, costs < 1% of the time
 
 
 def odometry_size(height: int, width: int, max_width: int) -> tuple[int, int]:
@@ -109,9 +112,11 @@ def track_camera(source, config: SeeTrekConfig) -> tuple[torch.Tensor, CameraTra
 def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeatures, progress=None) -> VideoAnalysis:
     """Detect classes and track the camera over every ``config.interval``-th frame of ``source``.
 
-    Three stages overlap: a reader thread decodes ahead, a detector thread runs onnxruntime on each
-    chunk, and the calling thread runs odometry on the same chunk meanwhile (both release the GIL in
-    their kernels). ``config.detector_threads`` and ``config.odometry_threads`` budget the cores.
+    Three stages overlap: a reader thread decodes ahead, detector threads run onnxruntime on the
+    chunks, and the calling thread runs odometry meanwhile (both release the GIL in their kernels).
+    ``config.detector_threads`` detector calls run at once, each on one core (single-threaded calls on
+    consecutive chunks waste none of the time a multi-threaded call loses to its barriers when
+    odometry and decoding share the cores); ``config.odometry_threads`` budgets the odometry.
 
     Args:
         source: an open :class:`~seetrek_torch.video.VideoSource`.
@@ -120,6 +125,8 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
         features: the odometry feature extractor.
         progress: optional tqdm-like bar, advanced by source frames.
     """
+    limit_malloc_arenas()  # before the reader and detector threads make their first allocations
+    workers = config.detector_threads or available_cores()
     info = source.info
     tracker = CameraTracker(config, info.height, info.width, features)
     indices, detections = [], deque()
@@ -138,7 +145,7 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
         torch.inference_mode(),
         torch_threads(config.odometry_threads),
         (progress if progress is not None else nullcontext()),
-        ThreadPoolExecutor(1, thread_name_prefix="seetrek-detect") as detect,
+        ThreadPoolExecutor(workers, thread_name_prefix="seetrek-detect") as detect,
         prefetch(_sampled_chunks(source, config, progress), depth=2) as chunks,
     ):
         while True:
@@ -153,8 +160,10 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
             tracker.update(frames)
             timer["odometry"] += time.perf_counter() - began
             indices.append(chunk_indices)
-            # at most two chunks wait for the detector, which bounds the frames held in memory
-            while len(detections) > 2 or (detections and detections[0].done()):
+            if len(indices) % _TRIM_EVERY == 0:
+                release_free_memory()
+            # at most one chunk per detector thread, plus one, waits: that bounds the frames held in memory
+            while len(detections) > workers + 1 or (detections and detections[0].done()):
                 collect(detections.popleft())
         while detections:
             collect(detections.popleft())

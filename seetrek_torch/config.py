@@ -26,7 +26,8 @@ class SeeTrekConfig:
         detector_size: long side of the detector input in pixels.
         confidence: detection score threshold.
         iou: NMS IoU threshold (only for heads that need NMS).
-        detector_threads: onnxruntime intra-op threads; None lets onnxruntime use every core.
+        detector_threads: cores given to detection: that many single-threaded onnxruntime calls run
+            at once on consecutive chunks; None: every core.
         odometry_threads: torch intra-op threads while analysing (restored after); odometry's
             tensors are small, one thread wastes no time spinning beside the detector's. None: unchanged.
         intrinsics: camera matrix as a 3x3 nested list or ``(fx, fy, cx, cy)`` at source resolution;
@@ -83,6 +84,8 @@ class SeeTrekConfig:
             (self.bev_plane in ("xz", "xy"), "bev_plane must be 'xz' or 'xy'"),
             (self.reader in ("auto", "decord", "pyav"), "reader must be 'auto', 'decord' or 'pyav'"),
             (self.chunk_size >= 1, "chunk_size must be >= 1"),
+            (self.detector_threads is None or (isinstance(self.detector_threads, int) and self.detector_threads >= 1),
+             "detector_threads must be None or an int >= 1"),
         ]
         for ok, message in checks:
             if not ok:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import os
+import threading
 import warnings
 from dataclasses import dataclass
 from typing import Optional, Union
@@ -209,8 +210,9 @@ class _Runtime:
 class Detector:
     """A YOLO ONNX detector run by onnxruntime on batches of RGB frames.
 
-    The onnxruntime session is created on first use and dropped when pickled, so a Detector can be
-    sent to DataLoader workers. A model with a dynamic input keeps the frames' aspect ratio; one with
+    Each thread that calls the detector gets its own onnxruntime session, created on its first call
+    and dropped when pickled, so a Detector can be shared by detector threads and sent to DataLoader
+    workers. A model with a dynamic input keeps the frames' aspect ratio; one with
     a static square input gets square letterboxes.
 
     Args:
@@ -239,18 +241,25 @@ class Detector:
             raise InputError(f"threads must be None or an int >= 1, got {threads!r}")
         self.path = resolve_detector(model)
         self.size, self.confidence, self.iou, self.threads = size, confidence, iou, threads
-        self._loaded: Optional[_Runtime] = None
+        self._sessions = threading.local()
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        state["_loaded"] = None  # onnxruntime sessions cannot be pickled; each process opens its own
+        del state["_sessions"]  # onnxruntime sessions cannot be pickled; each process opens its own
         return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._sessions = threading.local()
 
     @property
     def _runtime(self) -> _Runtime:
-        if self._loaded is None:
-            self._loaded = self._load()
-        return self._loaded
+        # one session per calling thread: concurrent calls into one session share its memory arena,
+        # which then grows by hundreds of MB whenever their peaks happen to coincide
+        runtime = getattr(self._sessions, "runtime", None)
+        if runtime is None:
+            runtime = self._sessions.runtime = self._load()
+        return runtime
 
     def _load(self) -> _Runtime:
         import onnxruntime as ort

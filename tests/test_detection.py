@@ -3,6 +3,7 @@
 import importlib.util
 import os
 import pickle
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -259,9 +260,27 @@ def test_pickling_before_and_after_use(images):
     before = pickle.loads(pickle.dumps(fresh))
     expected = fresh.class_sets(frame)
     after = pickle.loads(pickle.dumps(fresh))
-    assert after._loaded is None and fresh._loaded is not None
+    assert not hasattr(after._sessions, "runtime") and hasattr(fresh._sessions, "runtime")
     assert before.class_sets(frame) == after.class_sets(frame) == expected == [frozenset({"person"})]
     assert fresh.session.get_session_options().intra_op_num_threads == 1
+
+
+def test_each_calling_thread_gets_its_own_session(detector, images):
+    """Concurrent calls never share a session (and its memory arena); results do not depend on the thread."""
+    frames = images["astronaut"][None]
+    found = {}
+
+    def call(name: str) -> None:
+        found[name] = (detector.class_sets(frames), detector.session)
+
+    threads = [threading.Thread(target=call, args=(name,)) for name in ("a", "b")]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    call("main")
+    assert len({id(session) for _, session in found.values()}) == 3
+    assert found["a"][0] == found["b"][0] == found["main"][0] == [frozenset({"person"})]
 
 
 def test_static_input_model(detector, images, tmp_path):
