@@ -278,23 +278,28 @@ def job_scan(spec: dict[str, Any]) -> dict[str, Any]:
 
 
 def job_detector(spec: dict[str, Any]) -> dict[str, Any]:
-    """Our detector alone on the sampled frames, in the analysis' chunks; decoding is not timed."""
+    """Our detector alone on the sampled frames, in the analysis' chunks and thread layout (one
+    single-threaded call per core at once, the fastest layout here); decoding is not timed."""
+    from concurrent.futures import ThreadPoolExecutor
+
     import torch
 
     from seetrek_torch import SeeTrekConfig
     from seetrek_torch.detection import Detector
+    from seetrek_torch.pipeline import available_cores
     from seetrek_torch.video import open_video
 
     config = SeeTrekConfig().replace(**spec["overrides"])
     clock = Clock()
+    workers = config.detector_threads or available_cores()
     detector = clock.timed("setup", Detector, config.detector, size=config.detector_size,
-                           confidence=config.confidence, iou=config.iou, threads=config.detector_threads)
-    clock.timed("setup", lambda: detector.session)
+                           confidence=config.confidence, iou=config.iou, threads=1)
+    pool = ThreadPoolExecutor(workers)
+    clock.timed("setup", lambda: list(pool.map(lambda _: detector.session, range(workers))))
     decode_s, sampled, held = 0.0, 0, []
 
     def detect() -> None:
-        for frames in held:
-            clock.timed("detect", detector.class_sets, frames)
+        clock.timed("detect", lambda: list(pool.map(detector.class_sets, held)))
         held.clear()
 
     with torch.inference_mode(), open_video(spec["video"], reader=config.reader) as source:
@@ -310,6 +315,7 @@ def job_detector(spec: dict[str, Any]) -> dict[str, Any]:
             if len(held) * config.chunk_size >= READ_AHEAD:
                 detect()
         detect()
+    pool.shutdown()
     done = clock.result(sampled=sampled, ms_per_frame=1000 * clock.stages.get("detect", 0.0) / max(sampled, 1))
     done["wall_s"] -= decode_s
     done["untimed_decode_s"] = decode_s
