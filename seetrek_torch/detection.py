@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import ast
 import os
-import threading
+import queue
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Optional, Union
+from typing import Iterator, Optional, Union
 
 import torch
 import torch.nn.functional as F
@@ -210,10 +211,10 @@ class _Runtime:
 class Detector:
     """A YOLO ONNX detector run by onnxruntime on batches of RGB frames.
 
-    Each thread that calls the detector gets its own onnxruntime session, created on its first call
-    and dropped when pickled, so a Detector can be shared by detector threads and sent to DataLoader
-    workers. A model with a dynamic input keeps the frames' aspect ratio; one with
-    a static square input gets square letterboxes.
+    Concurrent calls each run on their own onnxruntime session, taken from a pool of idle ones (a new
+    session opens when all are busy); sessions are dropped when pickled, so a Detector can be shared by
+    detector threads and sent to DataLoader workers. A model with a dynamic input keeps the frames'
+    aspect ratio; one with a static square input gets square letterboxes.
 
     Args:
         model: ``"yolo26n"`` (built by ``seetrek build-detector``) or a path to a YOLO ONNX file.
@@ -241,25 +242,29 @@ class Detector:
             raise InputError(f"threads must be None or an int >= 1, got {threads!r}")
         self.path = resolve_detector(model)
         self.size, self.confidence, self.iou, self.threads = size, confidence, iou, threads
-        self._sessions = threading.local()
+        self._idle: queue.LifoQueue = queue.LifoQueue()  # the most recently used session first
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        del state["_sessions"]  # onnxruntime sessions cannot be pickled; each process opens its own
+        del state["_idle"]  # onnxruntime sessions cannot be pickled; each process opens its own
         return state
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
-        self._sessions = threading.local()
+        self._idle = queue.LifoQueue()
 
-    @property
-    def _runtime(self) -> _Runtime:
-        # one session per calling thread: concurrent calls into one session share its memory arena,
-        # which then grows by hundreds of MB whenever their peaks happen to coincide
-        runtime = getattr(self._sessions, "runtime", None)
-        if runtime is None:
-            runtime = self._sessions.runtime = self._load()
-        return runtime
+    @contextmanager
+    def _runtime(self) -> Iterator[_Runtime]:
+        """An idle session for the duration of one call. Concurrent calls never share one: they would
+        share its memory arena, which grows by hundreds of MB whenever their peaks coincide."""
+        try:
+            runtime = self._idle.get_nowait()
+        except queue.Empty:
+            runtime = self._load()
+        try:
+            yield runtime
+        finally:
+            self._idle.put(runtime)
 
     def _load(self) -> _Runtime:
         import onnxruntime as ort
@@ -292,20 +297,22 @@ class Detector:
 
     @property
     def session(self):
-        """The onnxruntime InferenceSession, created on first access."""
-        return self._runtime.session
+        """An onnxruntime InferenceSession of the model (the first one opens on first access)."""
+        with self._runtime() as runtime:
+            return runtime.session
 
     @property
     def names(self) -> dict[int, str]:
         """Class names by id, from the model metadata (empty if it has none)."""
-        return self._runtime.names
+        with self._runtime() as runtime:
+            return runtime.names
 
     def class_name(self, class_id: int) -> str:
         """The name of a class id, ``class_<id>`` if the model does not name it."""
         return self.names.get(int(class_id), f"class_{int(class_id)}")
 
-    def _forward(self, batch: torch.Tensor) -> torch.Tensor:
-        runtime = self._runtime
+    @staticmethod
+    def _forward(runtime: _Runtime, batch: torch.Tensor) -> torch.Tensor:
         # Frame by frame: on this CPU a batch of one costs no more per frame than a batch of eight, and
         # the session's memory arena then holds one frame's activations instead of eight frames'.
         feeds = ({runtime.input_name: frame.contiguous().cpu().numpy()} for frame in batch.split(1))
@@ -322,9 +329,10 @@ class Detector:
             ``B`` Detections on the CPU, boxes in source pixels clipped to the frame.
         """
         _check_frames(frames)
-        runtime = self._runtime
-        batch, scale, pad = letterbox(frames, self.size, square=runtime.square)
-        found = decode_predictions(self._forward(batch), self.confidence, self.iou, end2end=runtime.end2end)
+        with self._runtime() as runtime:
+            batch, scale, pad = letterbox(frames, self.size, square=runtime.square)
+            predictions = self._forward(runtime, batch)
+        found = decode_predictions(predictions, self.confidence, self.iou, end2end=runtime.end2end)
         shape = tuple(frames.shape[-2:])
         for one in found:
             one.boxes = unletterbox_boxes(one.boxes, scale, pad, shape)

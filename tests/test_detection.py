@@ -260,27 +260,28 @@ def test_pickling_before_and_after_use(images):
     before = pickle.loads(pickle.dumps(fresh))
     expected = fresh.class_sets(frame)
     after = pickle.loads(pickle.dumps(fresh))
-    assert not hasattr(after._sessions, "runtime") and hasattr(fresh._sessions, "runtime")
+    assert after._idle.empty() and not fresh._idle.empty()
     assert before.class_sets(frame) == after.class_sets(frame) == expected == [frozenset({"person"})]
     assert fresh.session.get_session_options().intra_op_num_threads == 1
 
 
-def test_each_calling_thread_gets_its_own_session(detector, images):
-    """Concurrent calls never share a session (and its memory arena); results do not depend on the thread."""
-    frames = images["astronaut"][None]
+def test_concurrent_calls_get_their_own_session_and_sessions_are_reused(detector, images):
+    """Concurrent calls never share a session (and its memory arena); sequential calls reuse one."""
+    frame = images["astronaut"][None]
+    expected = detector.class_sets(frame)
     found = {}
 
-    def call(name: str) -> None:
-        found[name] = (detector.class_sets(frames), detector.session)
+    def call() -> None:
+        found["result"], found["session"] = detector.class_sets(frame), detector.session
 
-    threads = [threading.Thread(target=call, args=(name,)) for name in ("a", "b")]
-    for thread in threads:
+    with detector._runtime() as busy:  # another call holds this session meanwhile
+        thread = threading.Thread(target=call)
         thread.start()
-    for thread in threads:
         thread.join()
-    call("main")
-    assert len({id(session) for _, session in found.values()}) == 3
-    assert found["a"][0] == found["b"][0] == found["main"][0] == [frozenset({"person"})]
+    assert found["session"] is not busy.session
+    assert found["result"] == expected == [frozenset({"person"})]
+    sessions = {id(detector.session) for _ in range(3)}
+    assert len(sessions) == 1 and sessions <= {id(busy.session), id(found["session"])}
 
 
 def test_static_input_model(detector, images, tmp_path):
