@@ -243,6 +243,7 @@ class Detector:
         self.path = resolve_detector(model)
         self.size, self.confidence, self.iou, self.threads = size, confidence, iou, threads
         self._idle: queue.LifoQueue = queue.LifoQueue()  # the most recently used session first
+        self._names: Optional[dict[int, str]] = None  # read once: class_name must not wait for a session
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
@@ -304,23 +305,24 @@ class Detector:
     @property
     def names(self) -> dict[int, str]:
         """Class names by id, from the model metadata (empty if it has none)."""
-        with self._runtime() as runtime:
-            return runtime.names
+        if self._names is None:
+            with self._runtime() as runtime:
+                self._names = runtime.names
+        return self._names
 
     def class_name(self, class_id: int) -> str:
         """The name of a class id, ``class_<id>`` if the model does not name it."""
         return self.names.get(int(class_id), f"class_{int(class_id)}")
 
-    @staticmethod
-    def _forward(runtime: _Runtime, batch: torch.Tensor) -> torch.Tensor:
-        # Frame by frame: on this CPU a batch of one costs no more per frame than a batch of eight, and
-        # the session's memory arena then holds one frame's activations instead of eight frames'.
-        feeds = ({runtime.input_name: frame.contiguous().cpu().numpy()} for frame in batch.split(1))
-        return torch.cat([torch.from_numpy(runtime.session.run(None, feed)[0]) for feed in feeds])
+    def _forward(self, runtime: _Runtime, frame: torch.Tensor) -> tuple[torch.Tensor, tuple, tuple]:
+        """Raw predictions of one ``(1, 3, H, W)`` frame, with its letterbox scale and padding."""
+        batch, scale, pad = letterbox(frame, self.size, square=runtime.square)
+        output = runtime.session.run(None, {runtime.input_name: batch.contiguous().numpy()})[0]
+        return torch.from_numpy(output), scale, pad
 
     @torch.inference_mode()
     def detect(self, frames: torch.Tensor) -> list[Detections]:
-        """Detect objects in a batch of frames with one model call.
+        """Detect objects in a batch of frames.
 
         Args:
             frames: ``(B, 3, H, W)`` uint8 RGB.
@@ -329,9 +331,13 @@ class Detector:
             ``B`` Detections on the CPU, boxes in source pixels clipped to the frame.
         """
         _check_frames(frames)
+        # Frame by frame: on this CPU a batch of one costs no more per frame than a batch of eight, the
+        # session's arena then holds one frame's activations, and a 1920x1440 chunk is never converted
+        # to float at once (265 MB for eight frames).
         with self._runtime() as runtime:
-            batch, scale, pad = letterbox(frames, self.size, square=runtime.square)
-            predictions = self._forward(runtime, batch)
+            outputs = [self._forward(runtime, frame.cpu()) for frame in frames.split(1)]
+        _, scale, pad = outputs[0]
+        predictions = torch.cat([output for output, _, _ in outputs])
         found = decode_predictions(predictions, self.confidence, self.iou, end2end=runtime.end2end)
         shape = tuple(frames.shape[-2:])
         for one in found:
