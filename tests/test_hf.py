@@ -51,7 +51,9 @@ def test_family_presets_are_chosen_from_the_processor(family, wrapped):
 
 def test_batch_runs_forward_and_generate(family, wrapped, short_videos):
     name, processor, model = family
-    batch = wrapped(videos=short_videos, text=QUESTIONS)
+    # the prompts' point lists differ by a few tokens: a much longer second question makes padding certain
+    long_question = QUESTIONS[1] + " Answer in metres and name the objects that set the scale."
+    batch = wrapped(videos=short_videos, text=[QUESTIONS[0], long_question])
     mask = batch["attention_mask"]
     assert batch["input_ids"].shape[0] == 2 and (mask[:, 0] == 0).any() and mask[:, -1].all()  # left-padded
     placeholders = sum(int((batch["input_ids"] == i).sum()) for i in placeholder_ids(processor))
