@@ -23,7 +23,6 @@ from .results import VideoAnalysis
 __all__ = ["odometry_size", "grey_frames", "CameraTracker", "track_camera", "analyze_source"]
 
 _TRIM_EVERY = 8  # chunks between heap trims: bounds the free holes at ~40 MB, costs < 1% of the time
-_GREY_PIXELS = 4_000_000  # source pixels converted to float at once (16 MB per plane)
 
 
 def odometry_size(height: int, width: int, max_width: int) -> tuple[int, int]:
@@ -36,17 +35,16 @@ def odometry_size(height: int, width: int, max_width: int) -> tuple[int, int]:
 def grey_frames(frames: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     """uint8 RGB (B, 3, H, W) -> float grey (B, 1, h, w) in [0, 1] (BT.601 luma, antialiased resize).
 
-    In groups of at most ``_GREY_PIXELS`` source pixels: a 640x480 chunk is converted at once, a
-    1920x1440 one frame by frame, so a large source is never held in float whole. The luma is summed
-    in float before resizing: resizing the uint8 frames first is faster but its rounding to whole grey
-    levels costs keypoint precision (rotation misfits up to 3x larger on a pan).
+    Frame by frame: a frame's float planes stay in cache (a fifth faster at 640x480 than a chunk at
+    once) and a large source is never held in float whole. The luma is summed in float before
+    resizing: resizing the uint8 frames first is faster but its rounding to whole grey levels costs
+    keypoint precision (rotation misfits up to 3x larger on a pan).
     """
-    group = max(1, _GREY_PIXELS // (frames.shape[-2] * frames.shape[-1]))
-    return torch.cat([_grey_group(part, size) for part in frames.split(group)])
+    return torch.cat([_grey_frame(frame, size) for frame in frames.split(1)])
 
 
-def _grey_group(frames: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    red, green, blue = frames.unbind(1)
+def _grey_frame(frame: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    red, green, blue = frame.unbind(1)
     grey = red.float().mul_(0.299 / 255.0)
     grey = grey.add_(green.float(), alpha=0.587 / 255.0).add_(blue.float(), alpha=0.114 / 255.0).unsqueeze(1)
     if tuple(grey.shape[-2:]) != tuple(size):
