@@ -38,7 +38,7 @@ import evo
 import numpy as np
 import torch
 
-from seetrek_torch import SeeTrekConfig
+from seetrek_torch import PROFILES, SeeTrekConfig
 from seetrek_torch.analysis import CameraTracker
 from seetrek_torch.synthetic import read_tum_trajectory
 from seetrek_torch.video import open_video
@@ -149,6 +149,7 @@ def methods(intrinsics: torch.Tensor) -> list[tuple[str, Any]]:
     return [
         ("ours", lambda video: run_ours(video, _ours(intrinsics))),
         ("ours unit-scale", lambda video: run_ours(video, _ours(intrinsics, scale="unit"))),
+        ("ours fast profile", lambda video: run_ours(video, _ours(intrinsics, **PROFILES["fast"]))),
         ("ours f+30%", lambda video: run_ours(video, _ours(intrinsics, 1.3))),
         ("ours f-30%", lambda video: run_ours(video, _ours(intrinsics, 0.7))),
         ("reference", lambda video: run_reference(video, intrinsics.numpy(), CONFIG)),

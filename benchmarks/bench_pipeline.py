@@ -21,7 +21,7 @@ methods. Wall times are medians over ``--runs``; imports are outside the timed r
   then their Balanced-TopK (:func:`authors_selection`).
 - ``ours paper``: ``SeeTrek()`` (N = 4, K = 8, detector at 640), ``seetrek(video)``: keyframes with markers, both
   plots and the prompt.
-- ``ours fast``: ``SeeTrek(**fast_overrides)``, by default :data:`FAST_OVERRIDES`.
+- ``ours fast``: ``SeeTrek(**fast_overrides)``, by default the library's ``PROFILES["fast"]``.
 - floor, each measured alone: ``decode`` (PyAV threaded decoding of every frame, only every N-th converted to an
   RGB array), ``scan`` (our ``open_video(...).iter_sampled(N)``, what the analysis reads) and ``detector`` (our
   ``Detector.class_sets`` on chunks of sampled frames decoded ahead, outside the timer) at each detector setting.
@@ -52,9 +52,6 @@ from typing import Any, Callable
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_JSON = HERE / "results" / "pipeline.json"
-# The fast profile: a quarter of the detector's pixels and of the odometry's; what it costs in class sets and
-# keyframes is what the run's agreement columns report.
-FAST_OVERRIDES = {"detector_size": 320, "odometry_width": 320}
 LAPS_PER_MINUTE = 2.0
 SMOKE_SECONDS, SMOKE_SIZE = 3.0, (240, 320)
 METHODS = ("reference", "paper", "fast", "floor")
@@ -237,7 +234,8 @@ def job_ours(spec: dict[str, Any]) -> dict[str, Any]:
                "trajectory_3d": list(result.trajectory_3d.shape), "prompt_chars": len(result.prompt)}
     done = clock.result(frames=analysis.num_frames, sampled=len(analysis), keyframes=chosen,
                         keyframe_classes=[sorted(analysis.class_sets[position[f]]) for f in chosen],
-                        class_sets={frame: sorted(analysis.class_sets[i]) for frame, i in position.items()},
+                        class_sets={frame: sorted(analysis.class_sets[i]) for frame, i in position.items()
+                                    if analysis.detected[i]},
                         outputs=outputs, config={f.name: getattr(seetrek.config, f.name)
                                                  for f in dataclasses.fields(seetrek.config)})
     # the analysis' own stage timings, where the library records them
@@ -278,8 +276,9 @@ def job_scan(spec: dict[str, Any]) -> dict[str, Any]:
 
 
 def job_detector(spec: dict[str, Any]) -> dict[str, Any]:
-    """Our detector alone on the sampled frames, in the analysis' chunks and thread layout (one
-    single-threaded call per core at once, the fastest layout here); decoding is not timed."""
+    """Our detector alone on the sampled frames it runs on (every ``detection_stride``-th), in the
+    analysis' chunks and thread layout (one single-threaded call per core at once, the fastest layout
+    here); decoding is not timed."""
     from concurrent.futures import ThreadPoolExecutor
 
     import torch
@@ -296,7 +295,7 @@ def job_detector(spec: dict[str, Any]) -> dict[str, Any]:
                            confidence=config.confidence, iou=config.iou, threads=1)
     pool = ThreadPoolExecutor(workers)
     clock.timed("setup", lambda: list(pool.map(lambda _: detector.session, range(workers))))
-    decode_s, sampled, held = 0.0, 0, []
+    decode_s, sampled, detected, held = 0.0, 0, 0, []
 
     def detect() -> None:
         clock.timed("detect", lambda: list(pool.map(detector.class_sets, held)))
@@ -310,13 +309,15 @@ def job_detector(spec: dict[str, Any]) -> dict[str, Any]:
             decode_s += time.perf_counter() - began
             if chunk is None:
                 break
-            held.append(chunk[1])
+            held.append(chunk[1][-sampled % config.detection_stride::config.detection_stride])  # as the analysis
             sampled += len(chunk[0])
+            detected += len(held[-1])
             if len(held) * config.chunk_size >= READ_AHEAD:
                 detect()
         detect()
     pool.shutdown()
-    done = clock.result(sampled=sampled, ms_per_frame=1000 * clock.stages.get("detect", 0.0) / max(sampled, 1))
+    done = clock.result(sampled=sampled, detected=detected,
+                        ms_per_frame=1000 * clock.stages.get("detect", 0.0) / max(detected, 1))
     done["wall_s"] -= decode_s
     done["untimed_decode_s"] = decode_s
     return done
@@ -395,8 +396,14 @@ def build_jobs(args: argparse.Namespace, video: str) -> dict[str, tuple[str, dic
         for config, overrides in ((paper, {}), (fast, args.fast_overrides)):
             jobs.setdefault(f"decode N={config.interval}", ("decode", {"video": video, "interval": config.interval}))
             jobs.setdefault(f"scan N={config.interval}", ("scan", {"video": video, "overrides": overrides}))
-            jobs.setdefault(f"detector {config.detector_size}", ("detector", {"video": video, "overrides": overrides}))
+            jobs.setdefault(detector_job(config), ("detector", {"video": video, "overrides": overrides}))
     return jobs
+
+
+def detector_job(config) -> str:
+    """Name of the detector-floor job of a configuration: its input size and detection stride."""
+    stride = f" every {config.detection_stride}" if config.detection_stride > 1 else ""
+    return f"detector {config.detector_size}{stride}"
 
 
 def run_job(kind: str, spec: dict[str, Any], env: dict[str, str], folder: Path) -> dict[str, Any]:
@@ -466,10 +473,10 @@ def floors(results: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
     found = {}
     for name, overrides in (("paper", {}), ("fast", args.fast_overrides)):
         config = SeeTrekConfig().replace(**overrides)
-        decode, detector = results.get(f"decode N={config.interval}"), results.get(f"detector {config.detector_size}")
+        decode, detector = results.get(f"decode N={config.interval}"), results.get(detector_job(config))
         if decode and detector:
             found[name] = {"wall_s": decode["wall_s"] + detector["wall_s"], "decode_s": decode["wall_s"],
-                           "detector_s": detector["wall_s"], "detector_size": config.detector_size}
+                           "detector_s": detector["wall_s"], "detector": detector_job(config)}
     return found
 
 
@@ -513,7 +520,7 @@ def table(results: dict[str, Any], floor: dict[str, Any], agreement: dict[str, A
                      f"{kf:>8}{jaccard:>7}  {note}")
     for name, row in floor.items():
         lines.append(f"{'floor ' + name:<18}{row['wall_s']:>8.1f}{'':>8}{'':>8}{'':>8}{'':>8}{'':>7}  decode "
-                     f"{row['decode_s']:.1f} + detector {row['detector_size']} {row['detector_s']:.1f}")
+                     f"{row['decode_s']:.1f} + {row['detector']} {row['detector_s']:.1f}")
     return "\n".join(lines)
 
 
@@ -582,8 +589,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--size", type=parse_size, default=(480, 640), help="WxH of the rendered walk (640x480)")
     parser.add_argument("--minutes", type=float, default=2.0, help="length of the rendered walk (2)")
     parser.add_argument("--runs", type=int, default=3, help="runs of every job; wall times are medians (3)")
-    parser.add_argument("--fast-overrides", type=json.loads, default=FAST_OVERRIDES,
-                        help=f"SeeTrekConfig overrides of the fast profile, as JSON (default {json.dumps(FAST_OVERRIDES)})")
+    parser.add_argument("--fast-overrides", type=json.loads, default=None,
+                        help="SeeTrekConfig overrides of the fast profile, as JSON (default: the library's "
+                             "PROFILES['fast'])")
     parser.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated subset of {','.join(METHODS)}")
     parser.add_argument("--cache-dir", type=Path,
                         help="where renders are cached (default $SEETREK_CACHE_DIR/bench, else "
@@ -595,6 +603,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--spec", type=json.loads, help=argparse.SUPPRESS)
     parser.add_argument("--worker-out", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.fast_overrides is None and not args.worker:
+        # The fast profile: a quarter of the detector's pixels on half the sampled frames, a quarter of the
+        # odometry's pixels; what it costs in class sets and keyframes is what the agreement columns
+        # report. Imported here so that the jobs' processes import only what they measure.
+        from seetrek_torch.config import PROFILES
+
+        args.fast_overrides = PROFILES["fast"]
     if args.worker:
         return args
     args.methods = args.methods.split(",")

@@ -1,7 +1,7 @@
 """seetrek_torch: See&Trek training-free spatial prompts for multimodal LLMs, on CPU with PyTorch and Kornia."""
 
 from .collate import SeeTrekCollator
-from .config import SeeTrekConfig
+from .config import PROFILES, SeeTrekConfig
 from .errors import (
     ConfigError,
     DetectorError,
@@ -19,6 +19,7 @@ __all__ = [
     "SeeTrek",
     "SeeTrekCollator",
     "SeeTrekConfig",
+    "PROFILES",
     "SeeTrekResult",
     "VideoAnalysis",
     "analyze_video",

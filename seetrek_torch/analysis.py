@@ -120,6 +120,7 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
 
     Three stages overlap: a reader thread decodes ahead, detector threads run onnxruntime on the
     chunks, and the calling thread runs odometry meanwhile (both release the GIL in their kernels).
+    The detector sees every ``config.detection_stride``-th sampled frame; odometry sees them all.
     ``config.detector_threads`` detector calls run at once, each on one core (single-threaded calls on
     consecutive chunks waste none of the time a multi-threaded call loses to its barriers when
     odometry and decoding share the cores); ``config.odometry_threads`` budgets the odometry.
@@ -137,14 +138,24 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
     tracker = CameraTracker(config, info.height, info.width, features)
     indices, detections = [], deque()
     class_sets: list[frozenset] = []
+    detected: list[bool] = []
+    sampled = 0
     timer = {"odometry": 0.0, "detector": 0.0, "wait_detector": 0.0, "wait_reader": 0.0}
 
-    def collect(future) -> None:
-        waited = time.perf_counter()
-        found, seconds = future.result()
-        timer["wait_detector"] += time.perf_counter() - waited
-        timer["detector"] += seconds
-        class_sets.extend(found)
+    def collect(pending: tuple) -> None:
+        """Class sets of one chunk: its detected frames' from the future, empty sets for the rest."""
+        count, first, future = pending
+        found = []
+        if future is not None:
+            waited = time.perf_counter()
+            found, seconds = future.result()
+            timer["wait_detector"] += time.perf_counter() - waited
+            timer["detector"] += seconds
+        ran = [False] * count
+        ran[first::config.detection_stride] = [True] * len(found)
+        results = iter(found)
+        class_sets.extend(next(results) if flag else frozenset() for flag in ran)
+        detected.extend(ran)
 
     start = time.perf_counter()
     with (
@@ -161,7 +172,12 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
             if chunk is None:
                 break
             chunk_indices, frames = chunk
-            detections.append(detect.submit(_timed, detector.class_sets, frames))
+            # the chunk's frames at sampled positions that are multiples of the detection stride
+            first = -sampled % config.detection_stride
+            picked = frames[first::config.detection_stride]
+            future = detect.submit(_timed, detector.class_sets, picked) if len(picked) else None
+            detections.append((frames.shape[0], first, future))
+            sampled += frames.shape[0]
             began = time.perf_counter()
             tracker.update(frames)
             timer["odometry"] += time.perf_counter() - began
@@ -169,7 +185,7 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
             if len(indices) % _TRIM_EVERY == 0:
                 release_free_memory()
             # at most one chunk per detector thread, plus one, waits: that bounds the frames held in memory
-            while len(detections) > workers + 1 or (detections and detections[0].done()):
+            while len(detections) > workers + 1 or (detections and _ready(detections[0])):
                 collect(detections.popleft())
         while detections:
             collect(detections.popleft())
@@ -187,8 +203,13 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
         num_frames=int(source.info.num_frames),
         size=(int(info.height), int(info.width)),
         intrinsics=tracker.intrinsics,
+        detected=torch.tensor(detected, dtype=torch.bool),
         timings=timer,
     )
+
+
+def _ready(pending: tuple) -> bool:
+    return pending[2] is None or pending[2].done()
 
 
 def _timed(function, *args):

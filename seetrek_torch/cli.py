@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torchvision.utils import make_grid
 
-from .config import SELECTION_METHODS, SeeTrekConfig
+from .config import PROFILES, SELECTION_METHODS, SeeTrekConfig
 from .errors import SeeTrekError
 from .png import write_png
 
@@ -58,11 +58,13 @@ def _add_settings(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--selection", choices=SELECTION_METHODS, default=defaults.selection)
     parser.add_argument("--intrinsics", type=_intrinsics, default=None, help="fx,fy,cx,cy or a JSON file")
     parser.add_argument("--detector", default=defaults.detector, help="'yolo26n' or a YOLO .onnx path")
+    parser.add_argument("--profile", choices=sorted(PROFILES), default="paper",
+                        help="'paper' (the paper's settings) or 'fast' (see seetrek_torch.config.PROFILES)")
 
 
 def _settings(args: argparse.Namespace) -> dict:
-    return {"interval": args.interval, "keyframes": args.keyframes, "selection": args.selection,
-            "intrinsics": args.intrinsics, "detector": args.detector}
+    return {**PROFILES[args.profile], "interval": args.interval, "keyframes": args.keyframes,
+            "selection": args.selection, "intrinsics": args.intrinsics, "detector": args.detector}
 
 
 def _run(argv: Sequence[str]) -> int:

@@ -8,9 +8,18 @@ from typing import Any, Optional
 
 from .errors import ConfigError
 
-__all__ = ["SeeTrekConfig", "SELECTION_METHODS"]
+__all__ = ["SeeTrekConfig", "SELECTION_METHODS", "PROFILES"]
 
 SELECTION_METHODS = ("balanced", "topk", "temporal", "uniform")
+
+# Named sets of overrides. "paper": the paper's settings (the defaults). "fast": the detector at 320 on
+# every second sampled frame, odometry at 400 px wide with 400 keypoints; ~7.5x faster than the authors'
+# tooling on 640x480 video here, at the cost in class sets, keyframes and trajectory accuracy that
+# benchmarks/bench_pipeline.py and bench_odometry.py report.
+PROFILES: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "fast": {"detector_size": 320, "detection_stride": 2, "odometry_width": 400, "max_features": 400},
+}
 
 
 @dataclass(frozen=True)
@@ -26,6 +35,9 @@ class SeeTrekConfig:
         detector_size: long side of the detector input in pixels.
         confidence: detection score threshold.
         iou: NMS IoU threshold (only for heads that need NMS).
+        detection_stride: detect objects on every ``detection_stride``-th sampled frame only (odometry
+            still tracks every sampled frame); keyframes are chosen among the detected frames. 1, the
+            paper's choice, detects all; 2 halves the detector's time (the fast profile).
         detector_threads: cores given to detection: that many single-threaded onnxruntime calls run
             at once on consecutive chunks; None: every core.
         odometry_threads: torch intra-op threads while analysing (restored after); odometry's
@@ -55,6 +67,7 @@ class SeeTrekConfig:
     detector_size: int = 640
     confidence: float = 0.25
     iou: float = 0.7
+    detection_stride: int = 1
     detector_threads: Optional[int] = None
     odometry_threads: Optional[int] = 1
     intrinsics: Any = None
@@ -77,6 +90,8 @@ class SeeTrekConfig:
              "detector_size must be a multiple of 32, >= 32"),
             (0.0 <= self.confidence <= 1.0, "confidence must lie in [0, 1]"),
             (0.0 < self.iou <= 1.0, "iou must lie in (0, 1]"),
+            (isinstance(self.detection_stride, int) and self.detection_stride >= 1,
+             "detection_stride must be an int >= 1"),
             (0.0 < self.fov_degrees < 180.0, "fov_degrees must lie in (0, 180)"),
             (self.odometry_width >= 64, "odometry_width must be >= 64"),
             (self.max_features >= 16, "max_features must be >= 16"),
@@ -91,6 +106,13 @@ class SeeTrekConfig:
             if not ok:
                 raise ConfigError(f"SeeTrekConfig: {message}")
 
+    @classmethod
+    def profile(cls, name: str, **overrides: Any) -> "SeeTrekConfig":
+        """The settings of a named profile in :data:`PROFILES`, with ``overrides`` on top."""
+        if name not in PROFILES:
+            raise ConfigError(f"SeeTrekConfig: unknown profile {name!r}; known: {sorted(PROFILES)}")
+        return cls().replace(**{**PROFILES[name], **overrides})
+
     def replace(self, **overrides: Any) -> "SeeTrekConfig":
         """Return a copy with ``overrides`` applied; unknown names raise ConfigError."""
         known = {f.name for f in dataclasses.fields(self)}
@@ -101,6 +123,6 @@ class SeeTrekConfig:
 
     def analysis_key(self) -> dict:
         """The settings that change a VideoAnalysis (for caching): everything but selection/drawing."""
-        names = ("interval", "detector", "detector_size", "confidence", "iou", "intrinsics",
+        names = ("interval", "detector", "detector_size", "confidence", "iou", "detection_stride", "intrinsics",
                  "fov_degrees", "odometry_width", "max_features", "scale")
         return {name: getattr(self, name) for name in names}

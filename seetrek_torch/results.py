@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import base64
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Optional
 
 import torch
 
@@ -14,7 +14,7 @@ from .png import decode_png, encode_png
 
 __all__ = ["VideoAnalysis", "SeeTrekResult", "ANALYSIS_VERSION"]
 
-ANALYSIS_VERSION = 1
+ANALYSIS_VERSION = 2  # 2: the detected mask
 
 
 @dataclass
@@ -27,11 +27,13 @@ class VideoAnalysis:
             (x right, y down, z forward; its pose is the identity).
         rotations: (M, 3, 3) float32 camera-to-world rotations.
         step_status: (M,) int8 :class:`~seetrek_torch.odometry.StepStatus` of each frame's pose.
-        class_sets: M frozensets of detected COCO class names.
+        class_sets: M frozensets of detected COCO class names (empty where no detection ran).
         fps: frames per second of the source.
         num_frames: number of decoded source frames.
         size: (H, W) of the source frames.
         intrinsics: (3, 3) float64 camera matrix at source resolution.
+        detected: (M,) bool, the frames the detector ran on (all unless ``detection_stride`` > 1);
+            None means all.
         timings: seconds spent per stage of the analysis pass (informative, not compared).
     """
 
@@ -44,7 +46,16 @@ class VideoAnalysis:
     num_frames: int
     size: tuple
     intrinsics: torch.Tensor
+    detected: Optional[torch.Tensor] = None
     timings: dict = field(default_factory=dict, compare=False)
+
+    def __post_init__(self) -> None:
+        m = len(self)
+        if self.detected is None:
+            self.detected = torch.ones(m, dtype=torch.bool)
+        if self.detected.dtype != torch.bool or tuple(self.detected.shape) != (m,):
+            raise InputError(f"VideoAnalysis: detected must be a ({m},) bool tensor, "
+                             f"got {self.detected.dtype} {tuple(self.detected.shape)}")
 
     @property
     def step_ok(self) -> torch.Tensor:
@@ -67,6 +78,7 @@ class VideoAnalysis:
             "num_frames": int(self.num_frames),
             "size": [int(s) for s in self.size],
             "intrinsics": self.intrinsics.tolist(),
+            "detected": self.detected.tolist(),
             "timings": {k: float(v) for k, v in self.timings.items()},
         }
 
@@ -85,6 +97,7 @@ class VideoAnalysis:
             num_frames=int(data["num_frames"]),
             size=tuple(int(s) for s in data["size"]),
             intrinsics=torch.tensor(data["intrinsics"], dtype=torch.float64),
+            detected=torch.tensor(data["detected"], dtype=torch.bool).reshape(m),
             timings=dict(data.get("timings", {})),
         )
 

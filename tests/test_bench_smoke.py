@@ -12,7 +12,7 @@ pytest.importorskip("evo")
 pytest.importorskip("cv2")
 
 ROOT = Path(__file__).resolve().parents[1]
-METHODS = {"ours", "ours unit-scale", "ours f+30%", "ours f-30%", "reference", "reference KITTI-K"}
+METHODS = {"ours", "ours unit-scale", "ours fast profile", "ours f+30%", "ours f-30%", "reference", "reference KITTI-K"}
 METRICS = {"ate_rmse", "ate_over_spread", "rpe_rot_median_deg", "rpe_rot_p90_deg", "rot_over_5deg_share",
            "dir_median_deg", "dir_p90_deg", "nan_poses", "path_length", "ms_per_frame", "decode_ms_per_frame"}
 

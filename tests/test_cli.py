@@ -1,14 +1,19 @@
 """The seetrek command line on real files."""
 
+import json
 import subprocess
 import sys
 
+import pytest
+
+from seetrek_torch import PROFILES, ConfigError, SeeTrekConfig
 from seetrek_torch.cli import main
 
 
 def test_cli_writes_outputs_and_reports_bad_files(built_detector, walk_video, corrupt_video, tmp_path, capsys):
     out = tmp_path / "out"
-    code = main([str(corrupt_video), str(walk_video), "--out", str(out), "--keyframes", "4", "--question", "Where?"])
+    code = main([str(corrupt_video), str(walk_video), "--out", str(out), "--keyframes", "4", "--question", "Where?",
+                 "--profile", "fast"])
     assert code == 1
     err = capsys.readouterr().err
     assert "corrupt.mp4" in err and "error" in err
@@ -17,6 +22,18 @@ def test_cli_writes_outputs_and_reports_bad_files(built_detector, walk_video, co
     for name in ("bev.png", "trajectory_3d.png", "prompt.txt", "analysis.json", "contact_sheet.png"):
         assert name in produced
     assert (out / "walk" / "prompt.txt").read_text().rstrip().endswith("Where?")
+    detected = json.loads((out / "walk" / "analysis.json").read_text())["detected"]
+    assert detected == [i % 2 == 0 for i in range(len(detected))]  # the fast profile's detection stride
+
+
+def test_profiles_are_configs_with_overrides_on_top():
+    assert SeeTrekConfig.profile("paper") == SeeTrekConfig()
+    fast = SeeTrekConfig.profile("fast", keyframes=4)
+    assert fast == SeeTrekConfig(**PROFILES["fast"], keyframes=4) and fast.detection_stride == 2
+    with pytest.raises(ConfigError, match="unknown profile 'slow'"):
+        SeeTrekConfig.profile("slow")
+    with pytest.raises(ConfigError, match="detection_stride"):
+        SeeTrekConfig(detection_stride=0)
 
 
 def test_cli_console_script_fails_on_corrupt_file(built_detector, corrupt_video, tmp_path):

@@ -144,6 +144,7 @@ def test_cache_key_follows_content_and_analysis_settings(seetrek, short_videos, 
     assert cache.path(copy, seetrek.config) == cache.path(short_videos[0], seetrek.config)
     assert cache.path(copy, seetrek.config) == cache.path(copy, seetrek.config.replace(keyframes=2, preset="qwen2_vl"))
     assert cache.path(copy, seetrek.config) != cache.path(copy, seetrek.config.replace(interval=2))
+    assert cache.path(copy, seetrek.config) != cache.path(copy, seetrek.config.replace(detection_stride=2))
     frames = torch.zeros(4, 3, 8, 8, dtype=torch.uint8)
     assert content_hash(frames) == content_hash(frames.clone()) != content_hash(frames + 1)
 

@@ -77,6 +77,22 @@ def test_analysis_round_trip_and_encode_with_bounds(sample_result):
     assert torch.equal(restored.keyframes, r.keyframes)
 
 
+def test_detection_stride_detects_every_nth_sampled_frame_and_picks_among_them(sample_result):
+    """Chunks of 5 against a stride of 3: the detected positions run on across chunk boundaries."""
+    full = sample_result.analysis
+    r = SeeTrek(intrinsics=INTRINSICS, detection_stride=3, chunk_size=5)(SAMPLE)
+    a = r.analysis
+    assert torch.equal(a.detected, torch.arange(len(a)) % 3 == 0)
+    assert torch.equal(a.positions, full.positions)  # odometry still sees every sampled frame
+    assert all(a.class_sets[i] == (full.class_sets[i] if i % 3 == 0 else frozenset()) for i in range(len(a)))
+    position = {int(f): i for i, f in enumerate(a.frame_indices)}
+    assert len(r.keyframe_indices) == 8 and all(position[int(f)] % 3 == 0 for f in r.keyframe_indices)
+    restored = VideoAnalysis.from_dict(json.loads(json.dumps(a.to_dict())))
+    assert torch.equal(restored.detected, a.detected)
+    with pytest.raises(InputError, match="detected"):
+        VideoAnalysis(**{**vars(a), "detected": a.detected[1:]})
+
+
 def test_tensor_video_and_k_larger_than_frames(built_detector, walk_video):
     from seetrek_torch.video import open_video
 
