@@ -10,7 +10,6 @@ from typing import Optional, Sequence
 
 import torch
 import torch.nn.functional as F
-from torchvision.utils import make_grid
 
 from .config import PROFILES, SELECTION_METHODS, SeeTrekConfig
 from .errors import SeeTrekError
@@ -18,12 +17,21 @@ from .png import write_png
 
 __all__ = ["main", "write_outputs", "contact_sheet"]
 
+_GAP = 4  # white pixels between and around the contact sheet's images
+
 
 def contact_sheet(images: list[torch.Tensor], columns: int = 5) -> torch.Tensor:
     """All K + 2 images in one grid (resized to the first image's size): (3, H', W') uint8."""
     size = images[0].shape[-2:]
     same = [img if img.shape[-2:] == size else F.interpolate(img[None].float(), size=tuple(size))[0].byte() for img in images]
-    return make_grid(torch.stack(same), nrow=columns, padding=4, pad_value=255)
+    columns = min(columns, len(same))
+    rows = -(-len(same) // columns)
+    height, width = int(size[0]), int(size[1])
+    sheet = torch.full((3, rows * (height + _GAP) + _GAP, columns * (width + _GAP) + _GAP), 255, dtype=torch.uint8)
+    for i, image in enumerate(same):
+        top, left = _GAP + (i // columns) * (height + _GAP), _GAP + (i % columns) * (width + _GAP)
+        sheet[:, top : top + height, left : left + width] = image
+    return sheet
 
 
 def write_outputs(result, out_dir: Path) -> None:

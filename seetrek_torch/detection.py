@@ -10,9 +10,9 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Iterator, Optional, Union
 
+import numpy as np
 import torch
 import torch.nn.functional as F
-import torchvision
 
 from .detector_build import resolve_detector
 from .errors import DetectorError, InputError
@@ -123,20 +123,52 @@ def _decode_end2end(pred: torch.Tensor, confidence: float, max_det: int) -> list
     ]
 
 
+def batched_nms(boxes: torch.Tensor, scores: torch.Tensor, groups: torch.Tensor, iou: float) -> torch.Tensor:
+    """Greedy non-maximum suppression within each group, as ``torchvision.ops.batched_nms`` (tested equal).
+
+    Here so that the detector does not need torchvision, whose import alone is ~190 MB of resident memory.
+    Boxes of different groups are moved apart so that they never overlap; in score order, a box is kept
+    unless it overlaps a kept box by IoU > ``iou``.
+
+    Args:
+        boxes: (n, 4) float x1, y1, x2, y2; scores: (n,); groups: (n,) int.
+
+    Returns:
+        (k,) long indices of the kept boxes, by decreasing score.
+    """
+    if boxes.numel() == 0:
+        return torch.zeros(0, dtype=torch.long)
+    order = scores.argsort(descending=True)
+    shifted = boxes.double() + (groups.double() * (float(boxes.max()) + 1))[:, None]
+    b = shifted[order].numpy()
+    area = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    low, high = np.maximum(b[:, None, :2], b[None, :, :2]), np.minimum(b[:, None, 2:], b[None, :, 2:])
+    inter = np.clip(high - low, 0, None).prod(axis=2)
+    overlap = inter / np.maximum(area[:, None] + area[None, :] - inter, np.finfo(np.float64).tiny)
+    suppressed = np.zeros(len(b), dtype=bool)
+    keep = []
+    for i in range(len(b)):
+        if not suppressed[i]:
+            keep.append(i)
+            suppressed |= overlap[i] > iou
+    return order[torch.as_tensor(keep, dtype=torch.long)]
+
+
 def _decode_raw(pred: torch.Tensor, confidence: float, iou: float, max_det: int) -> list[Detections]:
     batch = pred.shape[0]
     rows = pred.float().transpose(1, 2)
     scores, classes = rows[..., 4:].max(dim=2)
     image, anchor = torch.nonzero(scores > confidence, as_tuple=True)
     scores, classes = scores[image, anchor], classes[image, anchor]
-    boxes = torchvision.ops.box_convert(rows[image, anchor, :4], "cxcywh", "xyxy")
+    centre, extent = rows[image, anchor, :2], rows[image, anchor, 2:4]
+    boxes = torch.cat([centre - extent / 2, centre + extent / 2], dim=1)
     # Bounds the NMS cost when a low confidence lets most anchors through.
     if scores.numel() > _MAX_NMS * batch:
         top = scores.topk(_MAX_NMS * batch).indices
         image, scores, classes, boxes = image[top], scores[top], classes[top], boxes[top]
     # One NMS call for the whole batch: the group id separates images as well as classes.
     groups = image * (rows.shape[2] - 4) + classes
-    kept = torchvision.ops.batched_nms(boxes, scores, groups, iou)
+    kept = batched_nms(boxes, scores, groups, iou)
     per_image = [kept[image[kept] == b][:max_det] for b in range(batch)]
     return [Detections(boxes[k], scores[k], classes[k]) for k in per_image]
 

@@ -301,3 +301,24 @@ def test_class_names():
     assert class_names_from_metadata({"names": "{0: 'person', 1: 'bicycle'}"}) == {0: "person", 1: "bicycle"}
     with pytest.warns(UserWarning, match="class_<id>"):
         assert class_names_from_metadata({}) == {}
+
+
+def test_batched_nms_equals_torchvision_and_the_detector_needs_no_torchvision():
+    import subprocess
+    import sys
+
+    import torchvision
+
+    from seetrek_torch.detection import batched_nms
+
+    g = torch.Generator().manual_seed(0)
+    for _ in range(100):
+        n = int(torch.randint(0, 300, (1,), generator=g))
+        corner = torch.rand(n, 2, generator=g) * 600
+        boxes = torch.cat([corner, corner + torch.rand(n, 2, generator=g) * 150 + 1], 1)
+        scores, groups = torch.rand(n, generator=g), torch.randint(0, 5, (n,), generator=g)
+        iou = float(torch.rand(1, generator=g)) * 0.8 + 0.1
+        assert torch.equal(batched_nms(boxes, scores, groups, iou), torchvision.ops.batched_nms(boxes, scores, groups, iou))
+    # importing the library must not import torchvision (~190 MB resident)
+    code = "import sys, seetrek_torch, seetrek_torch.cli; print('torchvision' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "False"
