@@ -268,7 +268,7 @@ def job_scan(spec: dict[str, Any]) -> dict[str, Any]:
     config = SeeTrekConfig().replace(**spec["overrides"])
     clock = Clock()
     sampled = 0
-    with open_video(spec["video"], reader=config.reader) as source:
+    with open_video(spec["video"], reader=config.reader, decoder_threads=config.decoder_threads) as source:
         for indices, _ in source.iter_sampled(config.interval, config.chunk_size):
             sampled += len(indices)
         frames = source.info.num_frames

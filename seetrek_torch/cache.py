@@ -142,7 +142,7 @@ def encode_cached(seetrek, video: Any, question: Optional[str] = None, bounds: O
     """
     if cache is None:
         return seetrek(video, question, bounds)
-    with open_video(video, reader=seetrek.config.reader) as source:
+    with open_video(video, reader=seetrek.config.reader, decoder_threads=seetrek.config.decoder_threads) as source:
         analysis = cache.load(video, seetrek.config)
         if analysis is None:
             analysis = seetrek.analyze(source)

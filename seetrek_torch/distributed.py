@@ -190,7 +190,7 @@ class _Worker:
             config = config.replace(intrinsics=item["intrinsics"])
         bounds = item.get("bounds")
         out: dict[str, Any] = {}
-        with open_video(item["path"], reader=config.reader) as source:
+        with open_video(item["path"], reader=config.reader, decoder_threads=config.decoder_threads) as source:
             analysis = self.cache.load(item["path"], config) if self.cache is not None else None
             if analysis is None:
                 analysis = analyze_source(source, config, self.seetrek.detector, self.seetrek.features)

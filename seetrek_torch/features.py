@@ -182,7 +182,8 @@ def describe(smoothed: torch.Tensor, keypoints: torch.Tensor, angles: torch.Tens
     """Oriented BRIEF descriptors as +-1 floats, so L2 matchers are exact Hamming matchers.
 
     Test points are looked up at whole pixels of the blurred image with the pattern rotated to the
-    nearest of the precomputed angles, as ORB does: a gather costs a tenth of bilinear sampling. The
+    nearest of the precomputed angles, as ORB does: a gather costs a tenth of bilinear sampling
+    (``index_select``, a third of the time of ``take`` or advanced indexing here). The
     image is edge-padded by the pattern's reach, so test points of keypoints near the border stay on
     their own row; frames are described one at a time so the (N, 2 D) index stays in cache.
 
@@ -207,7 +208,8 @@ def describe(smoothed: torch.Tensor, keypoints: torch.Tensor, angles: torch.Tens
     base = (centre[..., 1].clamp(0, h - 1) + margin) * stride + centre[..., 0].clamp(0, w - 1) + margin
     descriptors = torch.empty(bsz, n, bits)
     for b in range(bsz):
-        values = flat[b].take(table[which[b]].add_(base[b, :, None])).view(n, bits, 2)
+        index = table.index_select(0, which[b]).add_(base[b, :, None]).view(-1)
+        values = flat[b].index_select(0, index).view(n, bits, 2)
         descriptors[b] = values[..., 0] < values[..., 1]
     return descriptors.mul_(2).sub_(1)
 

@@ -48,7 +48,8 @@ class SeeTrek(torch.nn.Module):
 
     @contextmanager
     def _opened(self, video: Any) -> Iterator[VideoSource]:
-        source = video if isinstance(video, VideoSource) else open_video(video, reader=self.config.reader)
+        source = video if isinstance(video, VideoSource) else open_video(
+            video, reader=self.config.reader, decoder_threads=self.config.decoder_threads)
         try:
             yield source
         finally:

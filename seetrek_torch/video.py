@@ -157,7 +157,8 @@ class VideoSource:
         self._info = replace(self._info, num_frames=num_frames)
 
 
-def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: float = 30.0) -> VideoSource:
+def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: float = 30.0,
+               decoder_threads: int | None = None) -> VideoSource:
     """Open a video file or wrap a frame tensor.
 
     Args:
@@ -166,6 +167,7 @@ def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: flo
             trusts the container's frame count until a scan has measured it) or ``"pyav"``; ignored for a
             tensor.
         fps: frame rate of a tensor (files carry their own).
+        decoder_threads: FFmpeg threads of PyAV's decoder; None lets FFmpeg choose (one per core).
 
     Raises:
         InputError: a tensor of the wrong dtype or shape, or an unknown reader.
@@ -173,6 +175,8 @@ def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: flo
     """
     if reader not in READERS:
         raise InputError(f"open_video: reader must be one of {READERS}, got {reader!r}")
+    if decoder_threads is not None and not (isinstance(decoder_threads, int) and decoder_threads >= 1):
+        raise InputError(f"open_video: decoder_threads must be None or an int >= 1, got {decoder_threads!r}")
     if isinstance(video, Tensor):
         return _TensorVideo(video, fps)
     if not isinstance(video, (str, os.PathLike)):
@@ -186,7 +190,7 @@ def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: flo
         raise VideoReadError(f"{path}: the file is empty (0 bytes)")
     if reader == "decord":
         return _first(_watched(lambda: iter((_DecordVideo(path),)), path))
-    return _first(_watched(lambda: iter((_PyAVVideo(path, read_with_decord=reader == "auto"),)), path))
+    return _first(_watched(lambda: iter((_PyAVVideo(path, reader == "auto", decoder_threads),)), path))
 
 
 class _TensorVideo(VideoSource):
@@ -226,9 +230,10 @@ class _TensorVideo(VideoSource):
 class _PyAVVideo(VideoSource):
     """A file decoded with PyAV (FFmpeg), each scan or read on a freshly opened container."""
 
-    def __init__(self, path: str, read_with_decord: bool) -> None:
+    def __init__(self, path: str, read_with_decord: bool, threads: int | None = None) -> None:
         self._path = path
         self._read_with_decord = read_with_decord
+        self._threads = threads
         self._decord: _DecordVideo | None = None
         # pts and keyframe flag of every frame, in presentation order; from a finished scan, or from
         # demuxing on the first read when no scan came first.
@@ -256,7 +261,10 @@ class _PyAVVideo(VideoSource):
         if not container.streams.video:
             container.close()
             raise VideoReadError(f"{self._path}: the file has no video stream")
-        container.streams.video[0].thread_type = "AUTO"
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"
+        if self._threads is not None:
+            stream.thread_count = self._threads
         return container
 
     def _decode(self, container: av.container.InputContainer) -> Iterator[av.VideoFrame]:

@@ -58,6 +58,17 @@ def test_sampled_indices_and_content(clip, frames, reader, interval):
     assert_same_views(decoded, frames, indices)
 
 
+def test_one_decoder_thread_decodes_the_same_frames(clip):
+    with open_video(clip, reader="pyav") as source:
+        _, threaded = scan(source, 4)
+    with open_video(clip, reader="pyav", decoder_threads=1) as source:
+        indices, single = scan(source, 4)
+        assert torch.equal(source.read([9, 2]), source.read([9, 2]))
+    assert torch.equal(single, threaded) and len(indices) == len(threaded)
+    with pytest.raises(InputError, match="decoder_threads"):
+        open_video(clip, decoder_threads=0)
+
+
 @pytest.mark.parametrize("reader", READERS)
 def test_read_by_index_equals_scanned_frames(clip, reader):
     with open_video(clip, reader=reader) as source:
