@@ -127,8 +127,9 @@ def batched_nms(boxes: torch.Tensor, scores: torch.Tensor, groups: torch.Tensor,
     """Greedy non-maximum suppression within each group, as ``torchvision.ops.batched_nms`` (tested equal).
 
     Here so that the detector does not need torchvision, whose import alone is ~190 MB of resident memory.
-    Boxes of different groups are moved apart so that they never overlap; in score order, a box is kept
-    unless it overlaps a kept box by IoU > ``iou``.
+    In score order, a box is kept unless a kept box of its group overlaps it by IoU > ``iou``. Each kept
+    box is compared with the boxes after it only, so memory stays linear in the number of boxes (up to
+    ``_MAX_NMS`` at a low confidence threshold).
 
     Args:
         boxes: (n, 4) float x1, y1, x2, y2; scores: (n,); groups: (n,) int.
@@ -136,21 +137,22 @@ def batched_nms(boxes: torch.Tensor, scores: torch.Tensor, groups: torch.Tensor,
     Returns:
         (k,) long indices of the kept boxes, by decreasing score.
     """
-    if boxes.numel() == 0:
-        return torch.zeros(0, dtype=torch.long)
     order = scores.argsort(descending=True)
-    shifted = boxes.double() + (groups.double() * (float(boxes.max()) + 1))[:, None]
-    b = shifted[order].numpy()
+    b = boxes[order].double().numpy()
+    group = groups[order].numpy()
     area = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
-    low, high = np.maximum(b[:, None, :2], b[None, :, :2]), np.minimum(b[:, None, 2:], b[None, :, 2:])
-    inter = np.clip(high - low, 0, None).prod(axis=2)
-    overlap = inter / np.maximum(area[:, None] + area[None, :] - inter, np.finfo(np.float64).tiny)
-    suppressed = np.zeros(len(b), dtype=bool)
+    alive = np.ones(len(b), dtype=bool)
     keep = []
     for i in range(len(b)):
-        if not suppressed[i]:
-            keep.append(i)
-            suppressed |= overlap[i] > iou
+        if not alive[i]:
+            continue
+        keep.append(i)
+        rest = b[i + 1 :]
+        width = np.clip(np.minimum(b[i, 2], rest[:, 2]) - np.maximum(b[i, 0], rest[:, 0]), 0, None)
+        height = np.clip(np.minimum(b[i, 3], rest[:, 3]) - np.maximum(b[i, 1], rest[:, 1]), 0, None)
+        inter = width * height
+        union = np.maximum(area[i] + area[i + 1 :] - inter, np.finfo(np.float64).tiny)
+        alive[i + 1 :] &= ~((inter / union > iou) & (group[i + 1 :] == group[i]))
     return order[torch.as_tensor(keep, dtype=torch.long)]
 
 
