@@ -71,15 +71,22 @@ class CameraTracker:
         self.centers: list[torch.Tensor] = []
         self.status: list[int] = []
 
-    def update(self, frames: torch.Tensor) -> None:
-        """Track a chunk of consecutive sampled frames, uint8 RGB (B, 3, H, W)."""
-        found = self.features(grey_frames(frames, self.size))
-        for b in range(frames.shape[0]):
+    def describe(self, frames: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Keypoints of a chunk, uint8 RGB (B, 3, H, W): the stateless half, safe in another thread."""
+        return self.features(grey_frames(frames, self.size))
+
+    def track(self, found: dict[str, torch.Tensor]) -> None:
+        """Chain the poses of a chunk described by :meth:`describe`, in frame order."""
+        for b in range(found["mask"].shape[0]):
             keep = found["mask"][b]
             rotation, center, step = self.odometry.update(found["keypoints"][b][keep], found["descriptors"][b][keep])
             self.rotations.append(rotation)
             self.centers.append(center)
             self.status.append(int(step))
+
+    def update(self, frames: torch.Tensor) -> None:
+        """Track a chunk of consecutive sampled frames, uint8 RGB (B, 3, H, W)."""
+        self.track(self.describe(frames))
 
     def poses(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """rotations (M, 3, 3) float32 camera-to-world, centres (M, 3) float32, status (M,) int8."""
@@ -96,6 +103,20 @@ def _sampled_chunks(source, config: SeeTrekConfig, progress):
         if progress is not None:
             progress.update(int(frames.shape[0]) * config.interval)
         yield chunk_indices, frames
+
+
+def _described(chunks, tracker: CameraTracker, timer: dict):
+    """(indices, frames, keypoints) of each chunk: the feature stage, inline or in a thread of its own.
+
+    Inference mode is entered per chunk, never across a ``yield``: a generator left suspended there (the
+    consumer raised) would restore the mode whenever it is collected, in the consumer's thread.
+    """
+    for chunk_indices, frames in chunks:
+        began = time.perf_counter()
+        with torch.inference_mode():
+            found = tracker.describe(frames)
+        timer["features"] += time.perf_counter() - began
+        yield chunk_indices, frames, found
 
 
 def _no_frames(source) -> VideoReadError:
@@ -140,7 +161,7 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
     class_sets: list[frozenset] = []
     detected: list[bool] = []
     sampled = 0
-    timer = {"odometry": 0.0, "detector": 0.0, "wait_detector": 0.0, "wait_reader": 0.0}
+    timer = {"odometry": 0.0, "features": 0.0, "detector": 0.0, "wait_detector": 0.0, "wait_reader": 0.0}
 
     def collect(pending: tuple) -> None:
         """Class sets of one chunk: its detected frames' from the future, empty sets for the rest."""
@@ -163,15 +184,18 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
         torch_threads(config.odometry_threads),
         (progress if progress is not None else nullcontext()),
         ThreadPoolExecutor(workers, thread_name_prefix="seetrek-detect") as detect,
-        prefetch(_sampled_chunks(source, config, progress), depth=2) as chunks,
+        prefetch(_sampled_chunks(source, config, progress), depth=2) as decoded,
+        _feature_stage(_described(decoded, tracker, timer), config.feature_thread) as chunks,
     ):
         while True:
-            waited = time.perf_counter()
+            waited, described = time.perf_counter(), timer["features"]
             chunk = next(chunks, None)
-            timer["wait_reader"] += time.perf_counter() - waited
+            waited = time.perf_counter() - waited
+            # without a feature thread the keypoints were extracted inside next(): that is not waiting
+            timer["wait_reader"] += waited if config.feature_thread else waited - (timer["features"] - described)
             if chunk is None:
                 break
-            chunk_indices, frames = chunk
+            chunk_indices, frames, found = chunk
             # the chunk's frames at sampled positions that are multiples of the detection stride
             first = -sampled % config.detection_stride
             picked = frames[first::config.detection_stride]
@@ -179,7 +203,7 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
             detections.append((frames.shape[0], first, future))
             sampled += frames.shape[0]
             began = time.perf_counter()
-            tracker.update(frames)
+            tracker.track(found)
             timer["odometry"] += time.perf_counter() - began
             indices.append(chunk_indices)
             if len(indices) % _TRIM_EVERY == 0:
@@ -206,6 +230,11 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
         detected=torch.tensor(detected, dtype=torch.bool),
         timings=timer,
     )
+
+
+def _feature_stage(described, in_thread: bool):
+    """The described chunks, extracted a chunk ahead in a thread of their own or inline."""
+    return prefetch(described, depth=1, name="seetrek-features") if in_thread else nullcontext(described)
 
 
 def _ready(pending: tuple) -> bool:

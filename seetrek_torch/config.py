@@ -13,12 +13,14 @@ __all__ = ["SeeTrekConfig", "SELECTION_METHODS", "PROFILES"]
 SELECTION_METHODS = ("balanced", "topk", "temporal", "uniform")
 
 # Named sets of overrides. "paper": the paper's settings (the defaults). "fast": the detector at 320 on
-# every second sampled frame, odometry at 400 px wide with 400 keypoints; ~7.5x faster than the authors'
-# tooling on 640x480 video here, at the cost in class sets, keyframes and trajectory accuracy that
-# benchmarks/bench_pipeline.py and bench_odometry.py report.
+# every second sampled frame, odometry at 400 px wide with 400 keypoints; the detector then needs one
+# core at most, so it gets one and the odometry keypoints get a thread of their own. About 8-9x faster
+# than the authors' tooling on 640x480 video here, at the cost in class sets, keyframes and trajectory
+# accuracy that benchmarks/bench_pipeline.py and bench_odometry.py report.
 PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
-    "fast": {"detector_size": 320, "detection_stride": 2, "odometry_width": 400, "max_features": 400},
+    "fast": {"detector_size": 320, "detection_stride": 2, "odometry_width": 400, "max_features": 400,
+             "detector_threads": 1, "feature_thread": True},
 }
 
 
@@ -42,6 +44,9 @@ class SeeTrekConfig:
             at once on consecutive chunks; None: every core.
         odometry_threads: torch intra-op threads while analysing (restored after); odometry's
             tensors are small, one thread wastes no time spinning beside the detector's. None: unchanged.
+        feature_thread: extract the odometry keypoints in a thread of their own, one chunk ahead of
+            the pose tracking. Worth it when detection leaves a core idle (the fast profile); at the
+            paper's settings the detector keeps both cores busy and the extra thread only contends.
         intrinsics: camera matrix as a 3x3 nested list or ``(fx, fy, cx, cy)`` at source resolution;
             ``None`` assumes ``fov_degrees`` of horizontal field of view.
         fov_degrees: assumed horizontal field of view when ``intrinsics`` is None. 60 degrees is
@@ -73,6 +78,7 @@ class SeeTrekConfig:
     detection_stride: int = 1
     detector_threads: Optional[int] = None
     odometry_threads: Optional[int] = 1
+    feature_thread: bool = False
     intrinsics: Any = None
     fov_degrees: float = 60.0
     odometry_width: int = 480
@@ -105,6 +111,7 @@ class SeeTrekConfig:
             (self.chunk_size >= 1, "chunk_size must be >= 1"),
             (self.decoder_threads is None or (isinstance(self.decoder_threads, int) and self.decoder_threads >= 1),
              "decoder_threads must be None or an int >= 1"),
+            (isinstance(self.feature_thread, bool), "feature_thread must be a bool"),
             (self.detector_threads is None or (isinstance(self.detector_threads, int) and self.detector_threads >= 1),
              "detector_threads must be None or an int >= 1"),
         ]

@@ -13,6 +13,7 @@ from kornia.geometry.epipolar import find_essential, motion_from_essential_choos
 __all__ = [
     "EssentialFit",
     "essential_ransac",
+    "nearest_rotation",
     "rotation_from_bearings",
     "rotation_ransac",
     "rotation_residual_px",
@@ -87,12 +88,17 @@ def essential_ransac(
     return best
 
 
-def rotation_from_bearings(b1: torch.Tensor, b2: torch.Tensor) -> torch.Tensor:
-    """Least-squares rotations with ``b2 ~ R b1`` (Kabsch) from unit bearings (..., P, 3) -> (..., 3, 3)."""
-    u, _, vh = torch.linalg.svd(b2.transpose(-1, -2) @ b1)
+def nearest_rotation(matrix: torch.Tensor) -> torch.Tensor:
+    """The rotation closest to each matrix (..., 3, 3) in the Frobenius norm (SVD, sign-corrected)."""
+    u, _, vh = torch.linalg.svd(matrix)
     fix = torch.ones_like(u[..., 0, :])
     fix[..., 2] = torch.sign(torch.linalg.det(u @ vh))
     return (u * fix[..., None, :]) @ vh
+
+
+def rotation_from_bearings(b1: torch.Tensor, b2: torch.Tensor) -> torch.Tensor:
+    """Least-squares rotations with ``b2 ~ R b1`` (Kabsch) from unit bearings (..., P, 3) -> (..., 3, 3)."""
+    return nearest_rotation(b2.transpose(-1, -2) @ b1)
 
 
 def rotation_residual_px(rotation: torch.Tensor, b1: torch.Tensor, b2: torch.Tensor, focal: float) -> torch.Tensor:

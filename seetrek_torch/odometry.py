@@ -9,7 +9,7 @@ from typing import Any, Optional
 import torch
 import torch.nn.functional as F
 
-from .epipolar import essential_ransac, pose_from_essential, rotation_ransac, triangulate_depths
+from .epipolar import essential_ransac, nearest_rotation, pose_from_essential, rotation_ransac, triangulate_depths
 from .pose_refinement import refine_pnp, refine_pose, sampson_inliers
 
 __all__ = ["StepStatus", "match_features", "Odometry", "SCALES"]
@@ -146,7 +146,8 @@ class Odometry:
         self._rotation = torch.eye(3, dtype=torch.float64)
         self._center = torch.zeros(3, dtype=torch.float64)
         self._step_length = 1.0  # length of the last two-view step, for the next one without depths
-        self._relative = (torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64))
+        # the last pose against the keyframe, the next PnP's start; None: no motion yet
+        self._relative: Optional[tuple[torch.Tensor, torch.Tensor]] = None
         self._held = 0
 
     def _bearings(self, points: torch.Tensor) -> torch.Tensor:
@@ -157,7 +158,7 @@ class Odometry:
         if depths is None:
             depths = torch.full((keypoints.shape[0],), float("nan"), dtype=torch.float64)
         self._keyframe = _Keyframe(keypoints, descriptors, self._rotation, self._center, depths)
-        self._relative = (torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64))
+        self._relative = None
 
     def _result(self, status: StepStatus) -> tuple[torch.Tensor, torch.Tensor, StepStatus]:
         return self._rotation.clone(), self._center.clone(), status
@@ -199,7 +200,8 @@ class Odometry:
     def _set_pose(self, rotation: torch.Tensor, translation: torch.Tensor) -> None:
         """Pose from the motion relative to the keyframe, ``X_new = R X_kf + t``."""
         kf = self._keyframe
-        self._rotation = kf.rotation @ rotation.T
+        # back onto SO(3): over thousands of chained steps, rounding would drift the product off it
+        self._rotation = nearest_rotation(kf.rotation @ rotation.T)
         self._center = kf.center - self._rotation @ translation
 
     def _rotation_step(self, rotation, rekey, keypoints, descriptors):
@@ -232,7 +234,8 @@ class Odometry:
         best = None
         # the last pose against this keyframe is the natural start; no motion is the fallback when
         # that start explains too few points (it can sit in the wrong basin of a near-planar view)
-        for start_r, start_t in (self._relative, (torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64))):
+        no_motion = (torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64))
+        for start_r, start_t in [no_motion] if self._relative is None else [self._relative, no_motion]:
             r, t, error = refine_pnp(start_r, start_t, points, n2[have], c["pnp_iterations"])
             inliers = int((error * self._focal < c["pnp_threshold_px"]).sum())
             if torch.isfinite(t).all() and (best is None or inliers > best[2]):

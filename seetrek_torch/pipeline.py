@@ -17,8 +17,8 @@ _DONE = object()
 
 
 @contextmanager
-def prefetch(items: Iterable[T], depth: int = 2) -> Iterator[Iterator[T]]:
-    """Iterate ``items`` in a background thread, at most ``depth`` items ahead.
+def prefetch(items: Iterable[T], depth: int = 2, name: str = "seetrek-reader") -> Iterator[Iterator[T]]:
+    """Iterate ``items`` in a background thread named ``name``, at most ``depth`` items ahead.
 
     Decoding releases the GIL, so the next chunk is decoded while the caller works on this one.
     An exception in the producer is raised in the consumer; leaving the block early stops it.
@@ -45,7 +45,7 @@ def prefetch(items: Iterable[T], depth: int = 2) -> Iterator[Iterator[T]]:
             return
         put((_DONE, None))
 
-    worker = threading.Thread(target=produce, name="seetrek-reader", daemon=True)
+    worker = threading.Thread(target=produce, name=name, daemon=True)
     worker.start()
 
     def consume() -> Iterator[T]:

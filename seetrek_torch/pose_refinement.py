@@ -28,14 +28,18 @@ def _skew(v: np.ndarray) -> np.ndarray:
 
 
 def _rodrigues(w: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) of the rotation vector ``w`` (3,); exact near zero."""
+    """Rotation matrix (3, 3) of the rotation vector ``w`` (3,); exact near zero, orthonormal at any angle.
+
+    Away from zero the formula uses the unit axis: with ``skew(w)`` itself, ``sin(t) / t`` and
+    ``(1 - cos t) / t^2`` multiply entries of size ``t`` and ``t^2``, which loses orthonormality
+    for the huge increments of a diverging Gauss-Newton step.
+    """
     theta = math.sqrt(float(w @ w))
-    k = _skew(w)
     if theta < 1e-8:
-        a, b = 1 - theta**2 / 6, 0.5 - theta**2 / 24
-    else:
-        a, b = math.sin(theta) / theta, (1 - math.cos(theta)) / theta**2
-    return np.eye(3) + a * k + b * (k @ k)
+        k = _skew(w)
+        return np.eye(3) + (1 - theta**2 / 6) * k + (0.5 - theta**2 / 24) * (k @ k)
+    k = _skew(w / theta)
+    return np.eye(3) + math.sin(theta) * k + (1 - math.cos(theta)) * (k @ k)
 
 
 # exp(+eps e_i) for i = 0, 1, 2, then exp(-eps e_i): the rotation perturbations of the Jacobian
@@ -69,9 +73,18 @@ def _tangent_basis(direction: np.ndarray) -> np.ndarray:
     return np.stack([first, np.cross(direction, first)], axis=1)
 
 
+def _median(values: np.ndarray) -> float:
+    """``np.median`` of a non-empty 1-D array, without its generic-reduction overhead (~5x faster here)."""
+    half = values.shape[0] // 2
+    if values.shape[0] % 2:
+        return float(np.partition(values, half)[half])
+    lower, upper = np.partition(values, (half - 1, half))[half - 1 : half + 1]
+    return float((lower + upper) / 2)
+
+
 def _cauchy_weights(norms: np.ndarray) -> np.ndarray:
     """Robust weights of residual norms, scaled by twice their median."""
-    scale = max(float(np.median(norms)) * 2, 1e-12)
+    scale = max(_median(norms) * 2, 1e-12)
     return 1 / (1 + np.square(norms / scale))
 
 

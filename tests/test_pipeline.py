@@ -1,5 +1,6 @@
 """End to end: the SeeTrek module on the sample video, tensor input, fallbacks and bad input."""
 
+import gc
 import json
 import math
 
@@ -91,6 +92,36 @@ def test_detection_stride_detects_every_nth_sampled_frame_and_picks_among_them(s
     assert torch.equal(restored.detected, a.detected)
     with pytest.raises(InputError, match="detected"):
         VideoAnalysis(**{**vars(a), "detected": a.detected[1:]})
+
+
+def test_feature_thread_gives_the_same_analysis(sample_result):
+    """Keypoints extracted a chunk ahead in their own thread: the same poses and class sets, timed apart."""
+    full = sample_result.analysis
+    a = SeeTrek(intrinsics=INTRINSICS, feature_thread=True, detector_threads=1)(SAMPLE).analysis
+    assert torch.equal(a.positions, full.positions) and torch.equal(a.rotations, full.rotations)
+    assert torch.equal(a.step_status, full.step_status) and a.class_sets == full.class_sets
+    assert a.timings["features"] > 0 and a.timings["odometry"] > 0
+
+
+@pytest.mark.parametrize("feature_thread", [False, True])
+def test_an_analysis_that_fails_midway_leaves_autograd_as_it_was(built_detector, monkeypatch, feature_thread):
+    """A stage that raises must not leave inference mode on in the caller's thread (a training loop's
+    next forward pass would then build no graph)."""
+    from seetrek_torch.odometry import Odometry
+
+    update, calls = Odometry.update, []
+
+    def failing_update(self, *args):
+        calls.append(1)
+        if len(calls) == 20:
+            raise RuntimeError("odometry failed")
+        return update(self, *args)
+
+    monkeypatch.setattr(Odometry, "update", failing_update)
+    with pytest.raises(RuntimeError, match="odometry failed"):
+        SeeTrek(intrinsics=INTRINSICS, feature_thread=feature_thread).analyze(SAMPLE)
+    gc.collect()  # a generator left suspended restores its modes when it is collected
+    assert torch.is_grad_enabled() and not torch.is_inference_mode_enabled()
 
 
 def test_tensor_video_and_k_larger_than_frames(built_detector, walk_video):

@@ -2,10 +2,13 @@
 
 import math
 
+import numpy as np
+import pytest
 import torch
 
 from seetrek_torch.features import brief_pattern, describe, rotated_patterns
-from seetrek_torch.pose_refinement import refine_pnp, refine_pose, sampson_inliers
+from seetrek_torch.epipolar import nearest_rotation
+from seetrek_torch.pose_refinement import _median, _rodrigues, refine_pnp, refine_pose, sampson_inliers
 
 
 def _rotation(x: float, y: float, z: float) -> torch.Tensor:
@@ -86,3 +89,29 @@ def test_descriptors_near_the_border_sample_their_own_rows():
         values = image[0, 0, y, x]
         expected = torch.where(values[:, 0] < values[:, 1], 1.0, -1.0)
         assert torch.equal(found[0, k], expected)
+
+
+@pytest.mark.parametrize("count", [1, 2, 3, 4, 101, 700])
+def test_median_equals_numpys(count):
+    values = np.random.default_rng(count).standard_normal(count) * 10.0 ** np.random.default_rng(0).integers(-6, 6)
+    assert _median(values) == float(np.median(values))
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-9, 0.3, 3.0, 1e3, 1e9])
+def test_rodrigues_stays_a_rotation_at_any_angle(angle):
+    """A diverging Gauss-Newton step can propose a huge rotation vector: still a rotation, never NaN."""
+    axis = np.array([0.48, -0.6, 0.64])
+    rotation = _rodrigues(axis * angle)
+    assert np.abs(rotation @ rotation.T - np.eye(3)).max() < 1e-12
+    assert np.linalg.det(rotation) == pytest.approx(1.0, abs=1e-12)
+    assert np.allclose(rotation @ axis, axis, atol=1e-12)  # the axis is fixed
+
+
+def test_nearest_rotation_projects_a_drifted_product_back_onto_so3():
+    rotation = _rotation(0.4, -0.2, 1.1)
+    drifted = rotation + 1e-4 * torch.randn(3, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    projected = nearest_rotation(drifted)
+    assert (projected @ projected.T - torch.eye(3, dtype=torch.float64)).abs().max() < 1e-12
+    assert torch.linalg.det(projected) == pytest.approx(1.0) and (projected - rotation).abs().max() < 1e-3
+    reflection = torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64))
+    assert torch.linalg.det(nearest_rotation(reflection)) == pytest.approx(1.0)
