@@ -212,7 +212,7 @@ class Odometry:
         return self._result(StepStatus.ROTATION)
 
     def _rekey(self, rotation, translation, pairs, b1, b2, n1, n2, keypoints, descriptors):
-        """Make the current frame the keyframe, with depths triangulated against the old one."""
+        """Make the current frame the keyframe, with depths triangulated against the old one and carried over."""
         c = self.conf
         length = translation.norm()
         # the two-view polish of the whole pose, free of the old depths' noise
@@ -220,6 +220,15 @@ class Odometry:
         translation = direction * length
         self._set_pose(rotation, translation)
         _, z2 = triangulate_depths(b1, b2, rotation, translation, c["min_triangulation_deg"])
+        # a point of known depth that the new pose still explains carries it over (moved into the new
+        # camera), averaged with its new triangulation: replacing it would restart the scale's noise at
+        # every new keyframe (benchmarks/NOTES.md, entry 18)
+        known = self._keyframe.depths[pairs[:, 0]]
+        moved = (b1 * (known / b1[:, 2])[:, None]) @ rotation.T + translation
+        misfit = (moved[:, :2] / moved[:, 2:] - n2).norm(dim=1) * self._focal
+        carried = torch.isfinite(known) & (moved[:, 2] > 0) & (misfit < c["pnp_threshold_px"])
+        fused = torch.where(torch.isfinite(z2), (moved[:, 2] + z2) / 2, moved[:, 2])
+        z2 = torch.where(carried, fused, z2)
         depths = torch.full((keypoints.shape[0],), float("nan"), dtype=torch.float64)
         depths[pairs[:, 1]] = z2
         self._new_keyframe(keypoints, descriptors, depths)
