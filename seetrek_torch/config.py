@@ -14,7 +14,7 @@ SELECTION_METHODS = ("balanced", "topk", "temporal", "uniform")
 
 # Named sets of overrides. "paper": the paper's settings (the defaults). "fast": the detector at 320 on
 # every second sampled frame, odometry at 400 px wide with 400 keypoints; the detector then needs one
-# core at most, so it gets one and the odometry keypoints get a thread of their own. About 8-9x faster
+# core at most, so it gets one and the odometry keypoints get a thread of their own. 7-9x faster
 # than the authors' tooling on 640x480 video here, at the cost in class sets, keyframes and trajectory
 # accuracy that benchmarks/bench_pipeline.py and bench_odometry.py report.
 PROFILES: dict[str, dict[str, Any]] = {
