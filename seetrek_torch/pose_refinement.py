@@ -74,7 +74,7 @@ def _tangent_basis(direction: np.ndarray) -> np.ndarray:
 
 
 def _median(values: np.ndarray) -> float:
-    """``np.median`` of a non-empty 1-D array, without its generic-reduction overhead (~5x faster here)."""
+    """``np.median`` of a non-empty 1-D array, without its generic-reduction overhead (~3x faster here)."""
     half = values.shape[0] // 2
     if values.shape[0] % 2:
         return float(np.partition(values, half)[half])
