@@ -17,7 +17,6 @@ from .config import SeeTrekConfig
 from .errors import InputError, SeeTrekError
 from .records import write_atomically
 from .results import ANALYSIS_VERSION, SeeTrekResult, VideoAnalysis
-from .video import open_video
 
 __all__ = ["AnalysisCache", "content_hash", "encode_cached", "json_value", "CACHE_VERSION"]
 
@@ -142,7 +141,7 @@ def encode_cached(seetrek, video: Any, question: Optional[str] = None, bounds: O
     """
     if cache is None:
         return seetrek(video, question, bounds)
-    with open_video(video, reader=seetrek.config.reader, decoder_threads=seetrek.config.decoder_threads) as source:
+    with seetrek.open(video) as source:
         analysis = cache.load(video, seetrek.config)
         if analysis is None:
             analysis = seetrek.analyze(source)

@@ -24,7 +24,7 @@ from .module import SeeTrek
 from .png import encode_png
 from .records import FORMATS, open_store, read_records, record_key, write_atomically
 from .selection import valid_mask
-from .video import DECODE_TIMEOUT_ENV, decode_timeout, open_video, stalled_decoders
+from .video import DECODE_TIMEOUT_ENV, decode_timeout, stalled_decoders
 from .pipeline import available_cores
 
 __all__ = ["preprocess", "read_manifest", "read_records", "BatchSummary", "ENGINES", "FORMATS"]
@@ -190,7 +190,7 @@ class _Worker:
             config = config.replace(intrinsics=item["intrinsics"])
         bounds = item.get("bounds")
         out: dict[str, Any] = {}
-        with open_video(item["path"], reader=config.reader, decoder_threads=config.decoder_threads) as source:
+        with self.seetrek.open(item["path"]) as source:  # reader and decoder threads: not item-specific
             analysis = self.cache.load(item["path"], config) if self.cache is not None else None
             if analysis is None:
                 analysis = analyze_source(source, config, self.seetrek.detector, self.seetrek.features)

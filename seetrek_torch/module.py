@@ -46,10 +46,13 @@ class SeeTrek(torch.nn.Module):
             c.detector, size=c.detector_size, confidence=c.confidence, iou=c.iou, threads=1
         )  # single-threaded calls, config.detector_threads of them at once (see analyze_source)
 
+    def open(self, video: Any) -> VideoSource:
+        """Open a path or wrap a (T, 3, H, W) uint8 tensor with this configuration's reader and decoder threads."""
+        return open_video(video, reader=self.config.reader, decoder_threads=self.config.decoder_threads)
+
     @contextmanager
     def _opened(self, video: Any) -> Iterator[VideoSource]:
-        source = video if isinstance(video, VideoSource) else open_video(
-            video, reader=self.config.reader, decoder_threads=self.config.decoder_threads)
+        source = video if isinstance(video, VideoSource) else self.open(video)
         try:
             yield source
         finally:
