@@ -56,6 +56,27 @@ def _check_frames(frames: torch.Tensor) -> None:
         raise InputError(f"frames must be non-empty, got shape {tuple(frames.shape)}")
 
 
+def _downscale_by_integers(frames: torch.Tensor, step_y: int, step_x: int) -> torch.Tensor:
+    """Bilinear downscaling (half-pixel centres, no antialiasing) by whole factors: uint8 (B, 3, H, W)
+    -> float (B, 3, H / step_y, W / step_x), the same values as ``F.interpolate(frames.float(), ...)``.
+
+    Each output pixel's source position is then the centre of a ``step`` block: one pixel for an odd
+    step, the mean of the middle two for an even one (the sums of whole grey levels are exact in float).
+    Only the pixels read are converted to float: 1920x1440 to 640x480 (ARKitScenes) becomes a strided
+    pick instead of a 33 MB float image interpolated.
+    """
+
+    def offsets(step: int) -> list[int]:
+        middle = (step - 1) // 2
+        return [middle] if step % 2 else [middle, middle + 1]
+
+    picks = [frames[..., y::step_y, x::step_x].float() for y in offsets(step_y) for x in offsets(step_x)]
+    total = picks[0]
+    for pick in picks[1:]:
+        total.add_(pick)
+    return total.mul_(1.0 / len(picks)) if len(picks) > 1 else total
+
+
 def letterbox(
     frames: torch.Tensor, size: int = 640, stride: int = 32, square: bool = False
 ) -> tuple[torch.Tensor, tuple[float, float], tuple[int, int]]:
@@ -83,11 +104,16 @@ def letterbox(
     height, width = frames.shape[-2:]
     ratio = size / max(height, width)
     new_h, new_w = max(round(height * ratio), 1), max(round(width * ratio), 1)
-    image = frames.float()
+    if (new_h, new_w) == (height, width):
+        image = frames.float()
+    elif height % new_h == 0 and width % new_w == 0:
+        image = _downscale_by_integers(frames, height // new_h, width // new_w)
+    else:
+        image = F.interpolate(frames.float(), size=(new_h, new_w), mode="bilinear", align_corners=False)
     if (new_h, new_w) != (height, width):
-        # Rounding to integers reproduces the uint8 image that Ultralytics resizes with OpenCV.
-        image = F.interpolate(image, size=(new_h, new_w), mode="bilinear", align_corners=False, antialias=False)
-        image = image.round_().clamp_(0.0, 255.0)
+        # Rounding to integers reproduces the uint8 image that Ultralytics resizes with OpenCV (bilinear
+        # weights are convex: no clamping needed).
+        image = image.round_()
     pad_w, pad_h = size - new_w, size - new_h
     if not square:
         pad_w, pad_h = pad_w % stride, pad_h % stride

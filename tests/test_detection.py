@@ -129,6 +129,16 @@ def test_letterbox_matches_ultralytics(images, ultralytics_yolo):  # the fixture
     assert difference.max() <= 1.0 + 1e-3
 
 
+@pytest.mark.parametrize("height, width, size", [(1440, 1920, 640), (480, 640, 320), (960, 1280, 320)])
+def test_letterbox_by_whole_factors_equals_bilinear_interpolation(images, height, width, size):
+    # whole factors (3, 2, 4 here) take a strided pick instead of interpolating the frame in float
+    frame = _resize(images["bus"], width, height)[None]
+    ours, _, (left, top) = letterbox(frame, size)
+    new_h, new_w = height * size // width, size
+    expected = F.interpolate(frame.float(), size=(new_h, new_w), mode="bilinear", align_corners=False).round() / 255
+    torch.testing.assert_close(ours[..., top : top + new_h, left : left + new_w], expected, rtol=0, atol=0)
+
+
 def test_letterbox_shapes():
     frames = torch.randint(0, 256, (2, 3, 480, 640), dtype=torch.uint8)
     batch, scale, pad = letterbox(frames)
