@@ -401,9 +401,9 @@ def build_jobs(args: argparse.Namespace, video: str) -> dict[str, tuple[str, dic
 
 
 def detector_job(config) -> str:
-    """Name of the detector-floor job of a configuration: its input size and detection stride."""
+    """Name of the detector-floor job of a configuration: its input size, interval and detection stride."""
     stride = f" every {config.detection_stride}" if config.detection_stride > 1 else ""
-    return f"detector {config.detector_size}{stride}"
+    return f"detector {config.detector_size} N={config.interval}{stride}"
 
 
 def run_job(kind: str, spec: dict[str, Any], env: dict[str, str], folder: Path) -> dict[str, Any]:

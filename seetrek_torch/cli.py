@@ -59,20 +59,25 @@ def _intrinsics(value: Optional[str]):
 
 
 def _add_settings(parser: argparse.ArgumentParser) -> None:
-    """The SeeTrekConfig options both ``seetrek`` and ``seetrek batch`` take."""
+    """The SeeTrekConfig options both ``seetrek`` and ``seetrek batch`` take.
+
+    Options left out keep the profile's value (the paper's defaults for ``--profile paper``).
+    """
     defaults = SeeTrekConfig()
-    parser.add_argument("--interval", type=int, default=defaults.interval, help="sample every N-th frame")
-    parser.add_argument("--keyframes", type=int, default=defaults.keyframes, help="number of keyframes K")
-    parser.add_argument("--selection", choices=SELECTION_METHODS, default=defaults.selection)
+    parser.add_argument("--interval", type=int, default=None,
+                        help=f"sample every N-th frame (paper: {defaults.interval}; the fast profile: "
+                             f"{PROFILES['fast'].get('interval', defaults.interval)})")
+    parser.add_argument("--keyframes", type=int, default=None, help=f"number of keyframes K ({defaults.keyframes})")
+    parser.add_argument("--selection", choices=SELECTION_METHODS, default=None, help=f"({defaults.selection})")
     parser.add_argument("--intrinsics", type=_intrinsics, default=None, help="fx,fy,cx,cy or a JSON file")
-    parser.add_argument("--detector", default=defaults.detector, help="'yolo26n' or a YOLO .onnx path")
+    parser.add_argument("--detector", default=None, help=f"'yolo26n' or a YOLO .onnx path ({defaults.detector})")
     parser.add_argument("--profile", choices=sorted(PROFILES), default="paper",
                         help="'paper' (the paper's settings) or 'fast' (see seetrek_torch.config.PROFILES)")
 
 
 def _settings(args: argparse.Namespace) -> dict:
-    return {**PROFILES[args.profile], "interval": args.interval, "keyframes": args.keyframes,
-            "selection": args.selection, "intrinsics": args.intrinsics, "detector": args.detector}
+    given = {name: getattr(args, name) for name in ("interval", "keyframes", "selection", "intrinsics", "detector")}
+    return {**PROFILES[args.profile], **{name: value for name, value in given.items() if value is not None}}
 
 
 def _run(argv: Sequence[str]) -> int:

@@ -12,14 +12,14 @@ __all__ = ["SeeTrekConfig", "SELECTION_METHODS", "PROFILES"]
 
 SELECTION_METHODS = ("balanced", "topk", "temporal", "uniform")
 
-# Named sets of overrides. "paper": the paper's settings (the defaults). "fast": the detector at 320 on
-# every second sampled frame, odometry at 400 px wide with 400 keypoints; the detector then needs one
-# core at most, so it gets one and the odometry keypoints get a thread of their own. 7-9x faster
-# than the authors' tooling on 640x480 video here, at the cost in class sets, keyframes and trajectory
-# accuracy that benchmarks/bench_pipeline.py and bench_odometry.py report.
+# Named sets of overrides. "paper": the paper's settings (the defaults). "fast": every 8th frame instead
+# of every 4th (for odometry and detection alike), the detector at 320 with one thread, odometry at 400 px
+# wide with 400 keypoints, its keypoints extracted in a thread of their own. About 10x faster than the
+# authors' tooling on 640x480 video here, at the cost in class sets, keyframes and trajectory accuracy
+# (fast camera motion: steps twice as long) that benchmarks/bench_pipeline.py and bench_odometry.py report.
 PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
-    "fast": {"detector_size": 320, "detection_stride": 2, "odometry_width": 400, "max_features": 400,
+    "fast": {"interval": 8, "detector_size": 320, "odometry_width": 400, "max_features": 400,
              "detector_threads": 1, "feature_thread": True},
 }
 
@@ -39,7 +39,7 @@ class SeeTrekConfig:
         iou: NMS IoU threshold (only for heads that need NMS).
         detection_stride: detect objects on every ``detection_stride``-th sampled frame only (odometry
             still tracks every sampled frame); keyframes are chosen among the detected frames. 1, the
-            paper's choice, detects all; 2 halves the detector's time (the fast profile).
+            paper's choice, detects all; 2 halves the detector's time.
         detector_threads: cores given to detection: that many single-threaded onnxruntime calls run
             at once on consecutive chunks; None: every core.
         odometry_threads: torch intra-op threads while analysing (restored after); odometry's

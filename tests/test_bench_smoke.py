@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from seetrek_torch import PROFILES
+
 pytest.importorskip("evo")
 pytest.importorskip("cv2")
 
@@ -35,6 +37,8 @@ def test_benchmark_smoke_run(tmp_path):
         if row["method"].startswith("ours") or not row["dropped"]:  # OpenCV may throw on the reference
             assert METRICS <= set(row), (row["method"], sorted(METRICS - set(row)))
         if row["method"].startswith("ours"):
-            assert row["nan_poses"] == 0 and row["steps"] == 9 and row["sampled"] == 10
+            interval = PROFILES["fast"]["interval"] if row["method"] == "ours fast profile" else 4
+            sampled = -(-40 // interval)
+            assert row["nan_poses"] == 0 and row["steps"] == sampled - 1 and row["sampled"] == sampled
     # renders are cached outside the repository, under the given cache dir
     assert len(list((tmp_path / "cache" / "bench").glob("*/video.mp4"))) == 2

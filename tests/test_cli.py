@@ -1,5 +1,6 @@
 """The seetrek command line on real files."""
 
+import argparse
 import json
 import subprocess
 import sys
@@ -7,7 +8,7 @@ import sys
 import pytest
 
 from seetrek_torch import PROFILES, ConfigError, SeeTrekConfig
-from seetrek_torch.cli import main
+from seetrek_torch.cli import _add_settings, _settings, main
 
 
 def test_cli_writes_outputs_and_reports_bad_files(built_detector, walk_video, corrupt_video, tmp_path, capsys):
@@ -22,14 +23,23 @@ def test_cli_writes_outputs_and_reports_bad_files(built_detector, walk_video, co
     for name in ("bev.png", "trajectory_3d.png", "prompt.txt", "analysis.json", "contact_sheet.png"):
         assert name in produced
     assert (out / "walk" / "prompt.txt").read_text().rstrip().endswith("Where?")
-    detected = json.loads((out / "walk" / "analysis.json").read_text())["detected"]
-    assert detected == [i % 2 == 0 for i in range(len(detected))]  # the fast profile's detection stride
+    analysis = json.loads((out / "walk" / "analysis.json").read_text())
+    assert analysis["frame_indices"][:3] == [0, 8, 16] and all(analysis["detected"])  # the fast profile's interval
+
+
+def test_cli_options_given_override_the_profile_and_the_others_keep_it():
+    parser = argparse.ArgumentParser()
+    _add_settings(parser)
+    assert _settings(parser.parse_args(["--profile", "fast"])) == PROFILES["fast"]
+    explicit = _settings(parser.parse_args(["--profile", "fast", "--interval", "4", "--keyframes", "6"]))
+    assert explicit == {**PROFILES["fast"], "interval": 4, "keyframes": 6}
+    assert SeeTrekConfig(**_settings(parser.parse_args([]))) == SeeTrekConfig()
 
 
 def test_profiles_are_configs_with_overrides_on_top():
     assert SeeTrekConfig.profile("paper") == SeeTrekConfig()
     fast = SeeTrekConfig.profile("fast", keyframes=4)
-    assert fast == SeeTrekConfig(**PROFILES["fast"], keyframes=4) and fast.detection_stride == 2
+    assert fast == SeeTrekConfig(**PROFILES["fast"], keyframes=4) and fast.interval == 8
     with pytest.raises(ConfigError, match="unknown profile 'slow'"):
         SeeTrekConfig.profile("slow")
     with pytest.raises(ConfigError, match="detection_stride"):
