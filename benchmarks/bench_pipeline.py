@@ -292,8 +292,7 @@ def job_detector(spec: dict[str, Any]) -> dict[str, Any]:
     clock = Clock()
     workers = config.detector_threads or available_cores()
     detector = clock.timed("setup", Detector, config.detector, size=config.detector_size,
-                           confidence=config.confidence, iou=config.iou, threads=1,
-                           precision=config.detector_precision)
+                           confidence=config.confidence, iou=config.iou, threads=1)
     pool = ThreadPoolExecutor(workers)
     clock.timed("setup", lambda: list(pool.map(lambda _: detector.session, range(workers))))
     decode_s, sampled, detected, held = 0.0, 0, 0, []
@@ -402,11 +401,9 @@ def build_jobs(args: argparse.Namespace, video: str) -> dict[str, tuple[str, dic
 
 
 def detector_job(config) -> str:
-    """Name of the detector-floor job of a configuration: its input size, interval, detection stride and
-    precision."""
+    """Name of the detector-floor job of a configuration: its input size, interval and detection stride."""
     stride = f" every {config.detection_stride}" if config.detection_stride > 1 else ""
-    precision = f" {config.detector_precision}" if config.detector_precision != "fp32" else ""
-    return f"detector {config.detector_size} N={config.interval}{stride}{precision}"
+    return f"detector {config.detector_size} N={config.interval}{stride}"
 
 
 def run_job(kind: str, spec: dict[str, Any], env: dict[str, str], folder: Path) -> dict[str, Any]:
@@ -607,9 +604,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--worker-out", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.fast_overrides is None and not args.worker:
-        # The fast profile (every 8th frame, the detector at 320 in bfloat16, a quarter of the odometry's
-        # pixels); what it costs in class sets and keyframes is what the agreement columns report.
-        # Imported here so that the jobs' processes import only what they measure.
+        # The fast profile: a quarter of the detector's pixels on half the sampled frames, a quarter of the
+        # odometry's pixels; what it costs in class sets and keyframes is what the agreement columns
+        # report. Imported here so that the jobs' processes import only what they measure.
         from seetrek_torch.config import PROFILES
 
         args.fast_overrides = PROFILES["fast"]

@@ -13,15 +13,14 @@ __all__ = ["SeeTrekConfig", "SELECTION_METHODS", "PROFILES"]
 SELECTION_METHODS = ("balanced", "topk", "temporal", "uniform")
 
 # Named sets of overrides. "paper": the paper's settings (the defaults). "fast": every 8th frame instead
-# of every 4th (for odometry and detection alike), the detector at 320 in bfloat16 (on CPUs that compute
-# it natively; float32 elsewhere) with one thread, odometry at 400 px wide with 400 keypoints, its
-# keypoints extracted in a thread of their own. About 10x faster than the authors' tooling on 640x480
-# video here, at the cost in class sets, keyframes and trajectory accuracy (fast camera motion: steps
-# twice as long) that benchmarks/bench_pipeline.py and bench_odometry.py report.
+# of every 4th (for odometry and detection alike), the detector at 320 with one thread, odometry at 400 px
+# wide with 400 keypoints, its keypoints extracted in a thread of their own. About 10x faster than the
+# authors' tooling on 640x480 video here, at the cost in class sets, keyframes and trajectory accuracy
+# (fast camera motion: steps twice as long) that benchmarks/bench_pipeline.py and bench_odometry.py report.
 PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
-    "fast": {"interval": 8, "detector_size": 320, "detector_precision": "bf16", "odometry_width": 400,
-             "max_features": 400, "detector_threads": 1, "feature_thread": True},
+    "fast": {"interval": 8, "detector_size": 320, "odometry_width": 400, "max_features": 400,
+             "detector_threads": 1, "feature_thread": True},
 }
 
 
@@ -38,10 +37,6 @@ class SeeTrekConfig:
         detector_size: long side of the detector input in pixels.
         confidence: detection score threshold.
         iou: NMS IoU threshold (only for heads that need NMS).
-        detector_precision: ``"fp32"`` (onnxruntime, the paper's detections) or ``"bf16"`` (OpenVINO in
-            bfloat16, the fast profile): about half the detector's time on CPUs with AMX, with the
-            class sets of ~3% of frames changed (benchmarks/NOTES.md, entry 21); fp32 with a warning on
-            CPUs without native bfloat16.
         detection_stride: detect objects on every ``detection_stride``-th sampled frame only (odometry
             still tracks every sampled frame); keyframes are chosen among the detected frames. 1, the
             paper's choice, detects all; 2 halves the detector's time.
@@ -80,7 +75,6 @@ class SeeTrekConfig:
     detector_size: int = 640
     confidence: float = 0.25
     iou: float = 0.7
-    detector_precision: str = "fp32"
     detection_stride: int = 1
     detector_threads: Optional[int] = None
     odometry_threads: Optional[int] = 1
@@ -106,7 +100,6 @@ class SeeTrekConfig:
              "detector_size must be a multiple of 32, >= 32"),
             (0.0 <= self.confidence <= 1.0, "confidence must lie in [0, 1]"),
             (0.0 < self.iou <= 1.0, "iou must lie in (0, 1]"),
-            (self.detector_precision in ("fp32", "bf16"), "detector_precision must be 'fp32' or 'bf16'"),
             (isinstance(self.detection_stride, int) and self.detection_stride >= 1,
              "detection_stride must be an int >= 1"),
             (0.0 < self.fov_degrees < 180.0, "fov_degrees must lie in (0, 180)"),
@@ -143,6 +136,6 @@ class SeeTrekConfig:
 
     def analysis_key(self) -> dict:
         """The settings that change a VideoAnalysis (for caching): everything but selection/drawing."""
-        names = ("interval", "detector", "detector_size", "confidence", "iou", "detector_precision",
-                 "detection_stride", "intrinsics", "fov_degrees", "odometry_width", "max_features", "scale")
+        names = ("interval", "detector", "detector_size", "confidence", "iou", "detection_stride", "intrinsics",
+                 "fov_degrees", "odometry_width", "max_features", "scale")
         return {name: getattr(self, name) for name in names}

@@ -1,5 +1,4 @@
-"""COCO object detection on frame batches: letterbox, a YOLO ONNX model in onnxruntime (or OpenVINO for
-bfloat16), box decoding."""
+"""COCO object detection on frame batches: letterbox, a YOLO ONNX model in onnxruntime, box decoding."""
 
 from __future__ import annotations
 
@@ -9,7 +8,7 @@ import queue
 import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Callable, Iterator, Optional, Union
+from typing import Iterator, Optional, Union
 
 import numpy as np
 import torch
@@ -19,7 +18,6 @@ from .detector_build import resolve_detector
 from .errors import DetectorError, InputError
 
 __all__ = [
-    "PRECISIONS",
     "Detections",
     "Detector",
     "letterbox",
@@ -30,9 +28,6 @@ __all__ = [
 
 _PAD_VALUE = 114.0  # Ultralytics' letterbox grey
 _MAX_NMS = 30000  # candidates kept before NMS, as in Ultralytics
-_COMPILED_SHAPES = 4  # input shapes an OpenVINO runtime keeps compiled (a video has one)
-
-PRECISIONS = ("fp32", "bf16")
 
 
 @dataclass
@@ -264,57 +259,19 @@ def class_names_from_metadata(metadata: dict[str, str]) -> dict[int, str]:
 
 @dataclass(frozen=True)
 class _Runtime:
-    """What a loaded model needs at run time: ``infer`` maps a (1, 3, h, w) float32 array to the raw output."""
+    """What a loaded model needs at run time."""
 
     session: object
-    infer: Callable[[np.ndarray], np.ndarray]
+    input_name: str
     names: dict
     end2end: Optional[bool]
     square: bool
 
 
-class _OpenVINOModel:
-    """An OpenVINO model inferring in bfloat16, compiled once per input shape (a video's letterboxes
-    share one; the last few shapes stay compiled)."""
-
-    def __init__(self, core, model, threads: Optional[int]) -> None:
-        self.core, self.model, self._compiled = core, model, {}
-        # one stream on the calling thread's budget; no pinning: the detector shares the cores
-        self.config = {"INFERENCE_PRECISION_HINT": "bf16", "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
-                       "INFERENCE_NUM_THREADS": threads or 0, "ENABLE_CPU_PINNING": False}
-
-    def __call__(self, batch: np.ndarray) -> np.ndarray:
-        request = self._compiled.pop(batch.shape, None)
-        if request is None:
-            model = self.model.clone()
-            model.reshape(list(batch.shape))
-            request = self.core.compile_model(model, "CPU", self.config).create_infer_request()
-        self._compiled[batch.shape] = request  # most recently used last
-        while len(self._compiled) > _COMPILED_SHAPES:
-            del self._compiled[next(iter(self._compiled))]
-        request.infer({0: batch})
-        return request.get_output_tensor(0).data.copy()
-
-
-def _openvino_core():
-    """An OpenVINO core whose CPU computes bfloat16 natively, or None (with a warning) when it does not."""
-    try:
-        import openvino
-    except ImportError as error:
-        raise DetectorError("precision='bf16' runs the detector in OpenVINO, which cannot be imported: "
-                            f"{error} (pip install openvino)") from error
-    core = openvino.Core()
-    if "BF16" not in core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
-        warnings.warn("this CPU has no native bfloat16 (AMX or AVX512-BF16); the detector runs in float32 "
-                      "in onnxruntime instead", stacklevel=3)
-        return None
-    return core
-
-
 class Detector:
-    """A YOLO ONNX detector run by onnxruntime (or OpenVINO, in bfloat16) on batches of RGB frames.
+    """A YOLO ONNX detector run by onnxruntime on batches of RGB frames.
 
-    Concurrent calls each run on their own session, taken from a pool of idle ones (a new
+    Concurrent calls each run on their own onnxruntime session, taken from a pool of idle ones (a new
     session opens when all are busy); sessions are dropped when pickled, so a Detector can be shared by
     detector threads and sent to DataLoader workers. A model with a dynamic input keeps the frames'
     aspect ratio; one with a static square input gets square letterboxes.
@@ -324,11 +281,7 @@ class Detector:
         size: long side of the detector input in pixels, a multiple of 32.
         confidence: detection score threshold.
         iou: NMS IoU threshold (for heads that need NMS).
-        threads: intra-op threads of each call; ``None`` lets the runtime choose.
-        precision: ``"fp32"`` (onnxruntime; the same detections as Ultralytics) or ``"bf16"`` (OpenVINO
-            with bfloat16 arithmetic): ~1.7x faster at 640 on CPUs with AMX, and
-            the class sets of ~97% of frames equal fp32's (benchmarks/NOTES.md, entry 21). On a CPU
-            without native bfloat16 it warns and runs fp32.
+        threads: onnxruntime intra-op threads; ``None`` lets onnxruntime choose.
     """
 
     def __init__(
@@ -338,10 +291,7 @@ class Detector:
         confidence: float = 0.25,
         iou: float = 0.7,
         threads: Optional[int] = None,
-        precision: str = "fp32",
     ) -> None:
-        if precision not in PRECISIONS:
-            raise InputError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         if not isinstance(size, int) or size < 32 or size % 32:
             raise InputError(f"size must be a multiple of 32, >= 32, got {size!r}")
         if not 0.0 <= confidence <= 1.0:
@@ -352,13 +302,12 @@ class Detector:
             raise InputError(f"threads must be None or an int >= 1, got {threads!r}")
         self.path = resolve_detector(model)
         self.size, self.confidence, self.iou, self.threads = size, confidence, iou, threads
-        self.precision = "bf16" if precision == "bf16" and _openvino_core() is not None else "fp32"
         self._idle: queue.LifoQueue = queue.LifoQueue()  # the most recently used session first
         self._names: Optional[dict[int, str]] = None  # read once: class_name must not wait for a session
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        del state["_idle"]  # sessions cannot be pickled; each process opens its own
+        del state["_idle"]  # onnxruntime sessions cannot be pickled; each process opens its own
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -379,9 +328,6 @@ class Detector:
             self._idle.put(runtime)
 
     def _load(self) -> _Runtime:
-        return self._load_openvino() if self.precision == "bf16" else self._load_onnxruntime()
-
-    def _load_onnxruntime(self) -> _Runtime:
         import onnxruntime as ort
 
         options = ort.SessionOptions()
@@ -397,35 +343,14 @@ class Detector:
         inputs = session.get_inputs()
         if len(inputs) != 1 or len(inputs[0].shape) != 4:
             raise DetectorError(f"detector {self.path} must take one (B, 3, H, W) input")
-        input_name = inputs[0].name
-        return self._runtime_of(session, lambda batch: session.run(None, {input_name: batch})[0],
-                                tuple(inputs[0].shape), session.get_modelmeta().custom_metadata_map)
-
-    def _load_openvino(self) -> _Runtime:
-        core = _openvino_core()
-        if core is None:  # unpickled on a machine without native bfloat16: warned, float32 it is
-            return self._load_onnxruntime()
-        try:
-            model = core.read_model(str(self.path))
-        except Exception as error:  # OpenVINO raises RuntimeError and friends for unreadable models
-            raise DetectorError(f"cannot load detector {self.path}: {error}") from error
-        if len(model.inputs) != 1 or model.inputs[0].get_partial_shape().rank.get_length() != 4:
-            raise DetectorError(f"detector {self.path} must take one (B, 3, H, W) input")
-        shape = tuple(d.get_length() if d.is_static else None for d in model.inputs[0].get_partial_shape())
-        framework = model.get_rt_info()["framework"] if model.has_rt_info(["framework"]) else {}
-        metadata = {key: value.astype(str) for key, value in framework.items()}
-        infer = _OpenVINOModel(core, model, self.threads)
-        return self._runtime_of(infer, infer, shape, metadata)
-
-    def _runtime_of(self, session, infer, shape: tuple, metadata: dict[str, str]) -> _Runtime:
-        """The runtime of a loaded model with input ``shape`` (B, 3, H, W), int or symbolic dimensions."""
-        _, _, height, width = shape
+        _, _, height, width = inputs[0].shape
         square = isinstance(height, int) or isinstance(width, int)
         if square and (height, width) != (self.size, self.size):
             raise DetectorError(f"detector {self.path} has a static {height}x{width} input; use size={height}")
+        metadata = session.get_modelmeta().custom_metadata_map
         return _Runtime(
             session=session,
-            infer=infer,
+            input_name=inputs[0].name,
             names=class_names_from_metadata(metadata),
             end2end={"True": True, "False": False}.get(metadata.get("end2end")),
             square=square,
@@ -433,8 +358,7 @@ class Detector:
 
     @property
     def session(self):
-        """The loaded model (the first one opens on first access): an onnxruntime InferenceSession, or
-        for ``precision="bf16"`` the OpenVINO model, compiled per input shape."""
+        """An onnxruntime InferenceSession of the model (the first one opens on first access)."""
         with self._runtime() as runtime:
             return runtime.session
 
@@ -453,7 +377,8 @@ class Detector:
     def _forward(self, runtime: _Runtime, frame: torch.Tensor) -> tuple[torch.Tensor, tuple, tuple]:
         """Raw predictions of one ``(1, 3, H, W)`` frame, with its letterbox scale and padding."""
         batch, scale, pad = letterbox(frame, self.size, square=runtime.square)
-        return torch.from_numpy(runtime.infer(batch.contiguous().numpy())), scale, pad
+        output = runtime.session.run(None, {runtime.input_name: batch.contiguous().numpy()})[0]
+        return torch.from_numpy(output), scale, pad
 
     @torch.inference_mode()
     def detect(self, frames: torch.Tensor) -> list[Detections]:

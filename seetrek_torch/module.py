@@ -43,8 +43,7 @@ class SeeTrek(torch.nn.Module):
         self.preset = load_preset(c.preset)
         self.features = BinaryFeatures(max_keypoints=c.max_features)
         self.detector = Detector(
-            c.detector, size=c.detector_size, confidence=c.confidence, iou=c.iou, threads=1,
-            precision=c.detector_precision,
+            c.detector, size=c.detector_size, confidence=c.confidence, iou=c.iou, threads=1
         )  # single-threaded calls, config.detector_threads of them at once (see analyze_source)
 
     def open(self, video: Any) -> VideoSource:

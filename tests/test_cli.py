@@ -44,9 +44,6 @@ def test_profiles_are_configs_with_overrides_on_top():
         SeeTrekConfig.profile("slow")
     with pytest.raises(ConfigError, match="detection_stride"):
         SeeTrekConfig(detection_stride=0)
-    with pytest.raises(ConfigError, match="detector_precision must be 'fp32' or 'bf16'"):
-        SeeTrekConfig(detector_precision="fp16")
-    assert fast.detector_precision == "bf16" and SeeTrekConfig().detector_precision == "fp32"
 
 
 def test_cli_console_script_fails_on_corrupt_file(built_detector, corrupt_video, tmp_path):

@@ -3,7 +3,6 @@
 import importlib.util
 import os
 import pickle
-import sys
 import threading
 from pathlib import Path
 
@@ -333,93 +332,3 @@ def test_batched_nms_equals_torchvision_and_the_detector_needs_no_torchvision():
     # importing the library must not import torchvision (~190 MB resident)
     code = "import sys, seetrek_torch, seetrek_torch.cli; print('torchvision' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "False"
-
-
-def _native_bf16() -> bool:
-    if importlib.util.find_spec("openvino") is None:
-        return False
-    import openvino
-
-    return "BF16" in openvino.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
-
-
-needs_bf16 = pytest.mark.skipif(not _native_bf16(), reason="precision='bf16' needs OpenVINO and a CPU with native bfloat16")
-
-
-@needs_bf16
-def test_bf16_detector_finds_what_fp32_finds(detector, images):
-    """OpenVINO in bfloat16: the same class sets as onnxruntime in float32 on nearly every frame, boxes within
-    a few pixels."""
-    bf16 = Detector(threads=1, precision="bf16")
-    assert bf16.precision == "bf16" and bf16.names == detector.names
-    frames = _fidelity_frames(images)
-    equal = 0
-    for frame in frames:
-        ours, theirs = bf16.detect(frame[None])[0], detector.detect(frame[None])[0]
-        equal += frozenset(ours.classes.tolist()) == frozenset(theirs.classes.tolist())
-        if ours.classes.tolist() == theirs.classes.tolist():
-            scale = max(frame.shape[1:]) / 640
-            torch.testing.assert_close(ours.boxes, theirs.boxes, atol=6 * scale, rtol=0)
-            torch.testing.assert_close(ours.scores, theirs.scores, atol=0.05, rtol=0)
-    assert equal >= 0.9 * len(frames), f"class sets equal on {equal}/{len(frames)} frames"
-    # one compiled model per input shape, the last few kept; a pickled copy compiles its own
-    with bf16._runtime() as runtime:
-        assert 1 <= len(runtime.infer._compiled) <= 4
-    copy = pickle.loads(pickle.dumps(bf16))
-    assert copy.class_sets(images["bus"][None]) == bf16.class_sets(images["bus"][None])
-
-
-@needs_bf16
-def test_bf16_detector_calls_run_at_once_in_threads(images):
-    """OpenVINO releases the GIL: two threads each get their own compiled model and the same answers."""
-    bf16 = Detector(threads=1, precision="bf16")
-    frame = images["astronaut"][None]
-    expected = bf16.class_sets(frame)
-    found = []
-    threads = [threading.Thread(target=lambda: found.append(bf16.class_sets(frame))) for _ in range(2)]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
-    assert found == [expected, expected] == [[frozenset({"person"})]] * 2
-
-
-def test_bf16_without_openvino_is_a_clear_error(monkeypatch):
-    monkeypatch.setitem(sys.modules, "openvino", None)  # import openvino now raises ImportError
-    with pytest.raises(DetectorError, match=r"OpenVINO, which cannot be imported.*pip install openvino"):
-        Detector(precision="bf16")
-    with pytest.raises(InputError, match="precision must be one of"):
-        Detector(precision="fp16")
-
-
-@pytest.mark.skipif(importlib.util.find_spec("openvino") is None, reason="needs OpenVINO")
-def test_bf16_on_a_cpu_without_native_bfloat16_warns_and_runs_fp32(monkeypatch, images):
-    import openvino
-
-    real = openvino.Core.get_property
-
-    def without_bf16(core, device, name):
-        found = real(core, device, name)
-        return [c for c in found if c != "BF16"] if name == "OPTIMIZATION_CAPABILITIES" else found
-
-    monkeypatch.setattr(openvino.Core, "get_property", without_bf16)
-    with pytest.warns(UserWarning, match="no native bfloat16"):
-        fallback = Detector(threads=1, precision="bf16")
-    assert fallback.precision == "fp32"
-    assert type(fallback.session).__name__ == "InferenceSession"
-    assert "person" in fallback.class_sets(images["astronaut"][None])[0]
-
-
-def _bf16_in_a_worker(frame: torch.Tensor) -> list:
-    torch.set_num_threads(1)  # as DataLoader does in its workers (libgomp's pool does not survive a fork)
-    return Detector(threads=1, precision="bf16").class_sets(frame)
-
-
-@needs_bf16
-def test_bf16_detector_works_in_a_forked_worker_after_the_parent_used_it(images):
-    import multiprocessing
-
-    frame = images["astronaut"][None]
-    expected = Detector(threads=1, precision="bf16").class_sets(frame)  # OpenVINO's threads now run here
-    with multiprocessing.get_context("fork").Pool(1) as pool:
-        assert pool.apply_async(_bf16_in_a_worker, (frame,)).get(timeout=120) == expected
