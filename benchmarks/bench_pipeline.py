@@ -604,9 +604,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--worker-out", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.fast_overrides is None and not args.worker:
-        # The fast profile: a quarter of the detector's pixels on half the sampled frames, a quarter of the
-        # odometry's pixels; what it costs in class sets and keyframes is what the agreement columns
-        # report. Imported here so that the jobs' processes import only what they measure.
+        # The fast profile (every 8th frame, the detector at 320, a quarter of the odometry's pixels); what
+        # it costs in class sets and keyframes is what the agreement columns report. Imported here so
+        # that the jobs' processes import only what they measure.
         from seetrek_torch.config import PROFILES
 
         args.fast_overrides = PROFILES["fast"]
