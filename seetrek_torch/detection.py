@@ -106,11 +106,11 @@ def letterbox(
     new_h, new_w = max(round(height * ratio), 1), max(round(width * ratio), 1)
     if (new_h, new_w) == (height, width):
         image = frames.float()
-    elif height % new_h == 0 and width % new_w == 0:
-        image = _downscale_by_integers(frames, height // new_h, width // new_w)
     else:
-        image = F.interpolate(frames.float(), size=(new_h, new_w), mode="bilinear", align_corners=False)
-    if (new_h, new_w) != (height, width):
+        if height % new_h == 0 and width % new_w == 0:
+            image = _downscale_by_integers(frames, height // new_h, width // new_w)
+        else:
+            image = F.interpolate(frames.float(), size=(new_h, new_w), mode="bilinear", align_corners=False)
         # Rounding to integers reproduces the uint8 image that Ultralytics resizes with OpenCV (bilinear
         # weights are convex: no clamping needed).
         image = image.round_()
