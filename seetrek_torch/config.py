@@ -59,7 +59,7 @@ class SeeTrekConfig:
             ``"unit"`` gives every translated step unit length, as in the paper.
         bev_plane: ``"xz"`` projects onto the ground plane of the first camera (top-down);
             ``"xy"`` reproduces the paper's literal X-Y plot.
-        reader: ``"auto"``, ``"decord"`` or ``"pyav"``.
+        reader: ``"auto"`` or ``"pyav"`` (PyAV), or ``"decord"``.
         decoder_threads: FFmpeg threads decoding a file with PyAV; None lets FFmpeg choose. 1 by
             default: the analysis keeps every core busy anyway, and one decoder thread spends a quarter
             less CPU time than FFmpeg's frame threads (2-minute walk: 1.6 s less wall time).

@@ -1,11 +1,11 @@
 """Video reading: a file or frame tensor as a stream of sampled frames, plus random access by index.
 
-``reader="auto"`` scans with PyAV, the faster streaming scan of ``examples/data/room.mp4`` (600 frames at
-640x480, every 4th frame, 2 cores: PyAV with threaded decoding 0.85 s, decord 1.12 s), and reads by index
-with decord, the reader of MLLM tooling, once a scan has confirmed that decord sees exactly the decoded
-frames; before that, or when decord cannot open the file (AV1), PyAV reads too. decord trusts the
-container's frame count and loops forever in native code on a frame past the real end (dmlc/decord#373),
-hence the check.
+``reader="auto"`` scans and reads with PyAV: the faster streaming scan of ``examples/data/room.mp4`` (600
+frames at 640x480, every 4th frame, 2 cores: PyAV with threaded decoding 0.85 s, decord 1.12 s), and reads
+by index whose groups of pictures (GOPs) decode in parallel, one decoder per torch thread: the 8 keyframes
+of a 2-minute 640x480 walk in ~0.6 s against ~1.2 s with decord, pixel for pixel the same frames.
+``reader="decord"`` (the reader of MLLM tooling) trusts the container's frame count and loops forever in
+native code on a frame past the real end (dmlc/decord#373) until a scan has measured the count.
 
 Every open, scan and read of a file runs on a watched thread: a decoder that produces no frame (and a demuxer
 no packet) for :func:`decode_timeout` seconds, a stalled network mount or a decoder stuck in a loop, is
@@ -19,6 +19,7 @@ import queue
 import threading
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import closing
 from dataclasses import dataclass, replace
 from typing import Callable, Iterator, Sequence, TypeVar
@@ -115,7 +116,7 @@ class VideoSource:
         wanted = _index_list(indices, self._info)
         unique = sorted(set(wanted))
         self._check_usable()
-        found = _first(self._watched(lambda: iter((self._read(unique),)))) if unique else {}
+        found = self._read_in_groups(unique) if unique else {}
         missing = [index for index in unique if index not in found]
         if missing:
             raise InputError(f"{self._info.name}: frame(s) {missing[:5]} could not be decoded, though the "
@@ -132,6 +133,29 @@ class VideoSource:
 
     def __exit__(self, *exc_info) -> None:
         self.close()
+
+    def _read_in_groups(self, indices: list[int]) -> dict[int, Tensor]:
+        """:meth:`_read` of each of :meth:`_groups`, the groups at once, each on a watched thread of its own.
+
+        One decoder per torch thread of the caller: one in a DataLoader worker, whose torch has one thread.
+        """
+        workers = torch.get_num_threads()
+        groups = _first(self._watched(lambda: iter((self._groups(indices, workers),))))
+
+        def read_group(group: list[int]) -> dict[int, Tensor]:
+            return _first(self._watched(lambda: iter((self._read(group),))))
+
+        if len(groups) == 1:
+            return read_group(groups[0])
+        found: dict[int, Tensor] = {}
+        with ThreadPoolExecutor(len(groups), thread_name_prefix="seetrek-read") as pool:
+            for part in pool.map(read_group, groups):
+                found.update(part)
+        return found
+
+    def _groups(self, indices: list[int], workers: int) -> list[list[int]]:
+        """Sorted, unique indices split into at most ``workers`` groups that decode independently."""
+        return [indices]
 
     def _watched(self, job: Callable[[], Iterator[_T]]) -> Iterator[_T]:
         """The items of ``job()``, produced on a watched thread; a stall marks this source abandoned."""
@@ -163,9 +187,8 @@ def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: flo
 
     Args:
         video: a path, or a uint8 ``(T, 3, H, W)`` RGB tensor.
-        reader: ``"auto"`` (PyAV scans, decord reads once a scan verified its count), ``"decord"`` (which
-            trusts the container's frame count until a scan has measured it) or ``"pyav"``; ignored for a
-            tensor.
+        reader: ``"auto"`` or ``"pyav"`` (PyAV scans and reads), or ``"decord"`` (which trusts the
+            container's frame count until a scan has measured it); ignored for a tensor.
         fps: frame rate of a tensor (files carry their own).
         decoder_threads: FFmpeg threads of PyAV's decoder; None lets FFmpeg choose (one per core).
 
@@ -190,7 +213,7 @@ def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: flo
         raise VideoReadError(f"{path}: the file is empty (0 bytes)")
     if reader == "decord":
         return _first(_watched(lambda: iter((_DecordVideo(path),)), path))
-    return _first(_watched(lambda: iter((_PyAVVideo(path, reader == "auto", decoder_threads),)), path))
+    return _first(_watched(lambda: iter((_PyAVVideo(path, decoder_threads),)), path))
 
 
 class _TensorVideo(VideoSource):
@@ -230,16 +253,13 @@ class _TensorVideo(VideoSource):
 class _PyAVVideo(VideoSource):
     """A file decoded with PyAV (FFmpeg), each scan or read on a freshly opened container."""
 
-    def __init__(self, path: str, read_with_decord: bool, threads: int | None = None) -> None:
+    def __init__(self, path: str, threads: int | None = None) -> None:
         self._path = path
-        self._read_with_decord = read_with_decord
         self._threads = threads
-        self._decord: _DecordVideo | None = None
         # pts and keyframe flag of every frame, in presentation order; from a finished scan, or from
         # demuxing on the first read when no scan came first.
         self._timestamps: list[int] | None = None
         self._keyframes: list[bool] | None = None
-        self._scanned = False
         with self._open() as container:
             stream = container.streams.video[0]
             rate = stream.average_rate or stream.guessed_rate or stream.base_rate
@@ -294,23 +314,49 @@ class _PyAVVideo(VideoSource):
                 keyframes.append(bool(frame.key_frame))
                 if index % interval == 0:
                     yield index, self._rgb(frame)
-        self._timestamps, self._keyframes, self._scanned = timestamps, keyframes, True
+        self._timestamps, self._keyframes = timestamps, keyframes
         self._set_count(len(timestamps))
 
-    def _read(self, indices: list[int]) -> dict[int, Tensor]:
-        decord = self._verified_decord()
-        if decord is not None:
-            return decord._read(indices)
+    def _seekable(self) -> bool:
+        """Whether frames can be found by pts (demuxing the file first when no scan came before)."""
         if self._timestamps is None:
             self._index_packets()
-        timestamps = self._timestamps
-        if None in timestamps or len(set(timestamps)) != len(timestamps):
-            return self._read_sequentially(indices)
-        position = {pts: index for index, pts in enumerate(timestamps)}
-        last_key, keyframe_before = 0, []
+        return None not in self._timestamps and len(set(self._timestamps)) == len(self._timestamps)
+
+    def _keyframe_before(self) -> list[int]:
+        """For every frame, the index of the keyframe that decoding it starts from."""
+        last_key, before = 0, []
         for index, is_key in enumerate(self._keyframes):
             last_key = index if is_key else last_key
-            keyframe_before.append(last_key)
+            before.append(last_key)
+        return before
+
+    def _groups(self, indices: list[int], workers: int) -> list[list[int]]:
+        """Whole GOPs per group, balanced by the frames each group decodes (longest first, to the lightest)."""
+        if workers < 2 or not self._seekable():
+            return [indices]
+        keyframe_before = self._keyframe_before()
+        runs: dict[int, list[int]] = {}
+        for index in indices:
+            if index < len(keyframe_before):
+                runs.setdefault(keyframe_before[index], []).append(index)
+        if len(runs) < 2:
+            return [indices]
+        groups: list[list[int]] = [[] for _ in range(min(workers, len(runs)))]
+        loads = [0] * len(groups)
+        for start, run in sorted(runs.items(), key=lambda item: item[0] - item[1][-1]):
+            lightest = loads.index(min(loads))
+            groups[lightest].extend(run)
+            loads[lightest] += run[-1] - start + 1
+        late = [index for index in indices if index >= len(keyframe_before)]  # past the end: left out by _read
+        return [sorted(group + (late if number == 0 else [])) for number, group in enumerate(groups)]
+
+    def _read(self, indices: list[int]) -> dict[int, Tensor]:
+        if not self._seekable():
+            return self._read_sequentially(indices)
+        timestamps = self._timestamps
+        position = {pts: index for index, pts in enumerate(timestamps)}
+        keyframe_before = self._keyframe_before()
         found: dict[int, Tensor] = {}
         with self._open() as container:
             stream = container.streams.video[0]
@@ -352,27 +398,6 @@ class _PyAVVideo(VideoSource):
             packets.sort()  # decode order to presentation order
         self._timestamps = [pts for pts, _ in packets]
         self._keyframes = [is_key for _, is_key in packets]
-
-    def _verified_decord(self) -> "_DecordVideo | None":
-        """decord for reading, once a scan has shown it counts exactly the decoded frames; else None."""
-        if not (self._read_with_decord and self._scanned):
-            return None
-        if self._decord is None:
-            try:
-                decord = _DecordVideo(self._path)
-            except VideoReadError:
-                self._read_with_decord = False  # e.g. AV1, which decord's FFmpeg cannot decode
-                return None
-            if decord.info.num_frames != self._info.num_frames or decord.info.size != self._info.size:
-                self._read_with_decord = False
-                return None
-            self._decord = decord
-        return self._decord
-
-    def close(self) -> None:
-        if self._decord is not None:
-            self._decord.close()
-            self._decord = None
 
 
 class _DecordVideo(VideoSource):

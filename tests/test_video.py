@@ -81,13 +81,28 @@ def test_read_by_index_equals_scanned_frames(clip, reader):
     assert before.shape == (4, 3, HEIGHT, WIDTH)
 
 
-def test_auto_reads_with_decord_only_after_a_scan(clip):
+def test_reads_decode_whole_gops_in_parallel_and_equal_one_decoder_and_decord(clip):
+    wanted = [37, 2, 15, 31, 8, 22, 15, 3]
     with open_video(clip) as source:
-        source.read([3])
-        assert source._decord is None
-        scan(source, 4)
-        source.read([3])
-        assert source._decord is not None
+        parallel = source.read(wanted)  # before a scan: the GOPs come from demuxing
+        unique = sorted(set(wanted))
+        groups = source._groups(unique, 2)
+        gop_of = source._keyframe_before()
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # one decoder per torch thread, as in a DataLoader worker
+        try:
+            assert source._groups(unique, torch.get_num_threads()) == [unique]
+            single = source.read(wanted)
+        finally:
+            torch.set_num_threads(threads)
+    assert len(groups) == 2 and sorted(sum(groups, [])) == unique
+    assert not {gop_of[i] for i in groups[0]} & {gop_of[i] for i in groups[1]}  # no GOP decoded twice
+    loads = [sum(max(i for i in group if gop_of[i] == gop) - gop + 1 for gop in {gop_of[i] for i in group})
+             for group in groups]
+    assert max(loads) - min(loads) <= 10  # balanced to within one GOP of 10 frames
+    with open_video(clip, reader="decord") as source:
+        decord = source.read(wanted)
+    assert torch.equal(parallel, single) and torch.equal(parallel, decord)
 
 
 def test_read_rejects_bad_indices(clip):
@@ -170,7 +185,6 @@ def test_av1_falls_back_to_pyav(frames, tmp_path):
         assert source.info.num_frames == NUM_FRAMES
         assert_same_views(decoded, frames, indices)
         assert torch.equal(source.read([8, 36]), decoded[[2, 9]])
-        assert source._decord is None
 
 
 def test_truncated_file_reports_the_decoded_count(frames, tmp_path):
