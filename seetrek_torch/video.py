@@ -269,6 +269,8 @@ class _PyAVVideo(VideoSource):
             if first is None:
                 raise VideoReadError(f"{path}: no video frame could be decoded")
             count = stream.frames or _count_from_duration(container, stream, float(rate))
+        # frames of the stream's own format and size convert straight to planes when that is exact
+        self._planar_format = first.format.name if _planar_conversion_is_exact(first) else None
         name = os.path.basename(path)
         super().__init__(VideoInfo(float(rate), count or self._demux_count(), first.height, first.width, name))
 
@@ -298,8 +300,10 @@ class _PyAVVideo(VideoSource):
 
     def _rgb(self, frame: av.VideoFrame) -> Tensor:
         """uint8 ``(3, H, W)``; a frame of another size (a mid-stream resolution change) is rescaled."""
-        array = frame.to_ndarray(format="rgb24", width=self._info.width, height=self._info.height)
-        return torch.from_numpy(array).permute(2, 0, 1)
+        height, width = self._info.height, self._info.width
+        if frame.format.name == self._planar_format and (frame.height, frame.width) == (height, width):
+            return _planar_rgb(frame)
+        return _packed_rgb(frame, height, width)
 
     def _demux_count(self) -> int:
         """Frame count from the packets, for containers that state neither count nor duration."""
@@ -460,6 +464,41 @@ class _DecordVideo(VideoSource):
 
     def close(self) -> None:
         self._reader = None
+
+
+def _packed_rgb(frame: av.VideoFrame, height: int, width: int) -> Tensor:
+    """uint8 ``(3, height, width)`` through FFmpeg's packed RGB: a channels-last view, transposed when stacked."""
+    return torch.from_numpy(frame.to_ndarray(format="rgb24", width=width, height=height)).permute(2, 0, 1)
+
+
+def _planar_rgb(frame: av.VideoFrame) -> Tensor:
+    """uint8 ``(3, H, W)`` through FFmpeg's planar RGB (``gbrp``), whose planes are copied as they are."""
+    planar = frame.reformat(format="gbrp")
+    rgb = torch.empty(3, frame.height, frame.width, dtype=torch.uint8)
+    for channel, plane in zip((1, 2, 0), planar.planes):  # gbrp stores green, blue, red
+        rows = torch.frombuffer(plane, dtype=torch.uint8).view(plane.height, plane.line_size)
+        rgb[channel].copy_(rows[:, : frame.width])
+    return rgb
+
+
+def _planar_conversion_is_exact(frame: av.VideoFrame) -> bool:
+    """Whether FFmpeg converts frames of this format, size and colour range to planar RGB exactly as to
+    packed RGB, tried on one frame of random pixels.
+
+    The planar path saves the (3, H, W) transposition of packed pixels, ~0.7 ms per 640x480 frame and
+    ~11 ms per 1920x1440 one here, but is not exact everywhere: yuv420p frames whose width lies 2-8 past a
+    multiple of 16 lose their last columns (FFmpeg 7 in PyAV 18), and 10-bit formats are dithered apart.
+    """
+    try:
+        probe = av.VideoFrame(frame.width, frame.height, frame.format.name)
+        probe.colorspace, probe.color_range = frame.colorspace, frame.color_range
+        noise = np.random.default_rng(0)
+        for plane in probe.planes:
+            plane.update(noise.integers(0, 256, plane.buffer_size, dtype=np.uint8).tobytes())
+        packed = _packed_rgb(probe, frame.height, frame.width)
+        return torch.equal(packed, _planar_rgb(probe))
+    except (av.FFmpegError, ValueError, TypeError):  # formats FFmpeg cannot allocate or convert to planes
+        return False
 
 
 def _demux(container: av.container.InputContainer) -> Iterator[av.Packet]:

@@ -206,3 +206,19 @@ def test_truncated_file_reports_the_decoded_count(frames, tmp_path):
             with pytest.raises(InputError, match="out of range"):
                 source.read([decoded])
             assert source.read([decoded - 1]).shape == (1, 3, HEIGHT, WIDTH)
+
+
+@pytest.mark.parametrize("width, planar", [(160, True), (162, False)])
+def test_frames_convert_through_planar_rgb_only_where_that_is_exact(tmp_path, width, planar):
+    # FFmpeg's planar RGB drops the last columns of yuv420p frames 2-8 pixels past a multiple of 16 wide
+    noise = torch.from_numpy(np.random.default_rng(0).integers(0, 256, (5, 3, 48, width), dtype=np.uint8))
+    path = tmp_path / f"noise_{width}.mkv"
+    write_video(noise, path, crf=18)
+    with open_video(path) as source:
+        assert (source._planar_format == "yuv420p") is planar
+        _, decoded = scan(source, 1)
+        read = source.read([4, 1])
+    with av.open(str(path)) as container:
+        packed = [frame.to_ndarray(format="rgb24") for frame in container.decode(video=0)]
+    expected = torch.from_numpy(np.stack(packed)).permute(0, 3, 1, 2)
+    assert torch.equal(decoded, expected) and torch.equal(read, expected[[4, 1]])
