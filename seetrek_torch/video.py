@@ -3,7 +3,8 @@
 ``reader="auto"`` scans and reads with PyAV: the faster streaming scan of ``examples/data/room.mp4`` (600
 frames at 640x480, every 4th frame, 2 cores: PyAV with threaded decoding 0.85 s, decord 1.12 s), and reads
 by index whose groups of pictures (GOPs) decode in parallel, one decoder per torch thread: the 8 keyframes
-of a 2-minute 640x480 walk in ~0.6 s against ~1.2 s with decord, pixel for pixel the same frames.
+of a 2-minute 640x480 walk in ~0.8 s against ~1.3 s with decord (~1.2 s with one decoder), pixel for
+pixel the same frames.
 ``reader="decord"`` (the reader of MLLM tooling) trusts the container's frame count and loops forever in
 native code on a frame past the real end (dmlc/decord#373) until a scan has measured the count.
 
