@@ -4,7 +4,8 @@
 frames at 640x480, every 4th frame, 2 cores: PyAV with threaded decoding 0.85 s, decord 1.12 s), and reads
 by index whose groups of pictures (GOPs) decode in parallel, one decoder per torch thread: the 8 keyframes
 of a 2-minute 640x480 walk in ~0.8 s against ~1.3 s with decord (~1.2 s with one decoder), pixel for
-pixel the same frames.
+pixel the same frames. Where a seek lands past the keyframe asked for (MPEG-TS seeks by byte position),
+reads decode from the start instead.
 ``reader="decord"`` (the reader of MLLM tooling) trusts the container's frame count and loops forever in
 native code on a frame past the real end (dmlc/decord#373) until a scan has measured the count.
 
@@ -15,6 +16,7 @@ abandoned with a VideoReadError instead of hanging a DataLoader worker or a batc
 
 from __future__ import annotations
 
+import itertools
 import os
 import queue
 import threading
@@ -261,6 +263,7 @@ class _PyAVVideo(VideoSource):
         # demuxing on the first read when no scan came first.
         self._timestamps: list[int] | None = None
         self._keyframes: list[bool] | None = None
+        self._seeks_land = True  # False once a seek has landed past its keyframe (MPEG-TS): decode from the start
         with self._open() as container:
             stream = container.streams.video[0]
             rate = stream.average_rate or stream.guessed_rate or stream.base_rate
@@ -270,8 +273,8 @@ class _PyAVVideo(VideoSource):
             if first is None:
                 raise VideoReadError(f"{path}: no video frame could be decoded")
             count = stream.frames or _count_from_duration(container, stream, float(rate))
-        # frames of the stream's own format and size convert straight to planes when that is exact
-        self._planar_format = first.format.name if _planar_conversion_is_exact(first) else None
+        # frames of the stream's own format, size and colour tags convert straight to planes when that is exact
+        self._planar_kind = _colour_kind(first) if _planar_conversion_is_exact(first) else None
         name = os.path.basename(path)
         super().__init__(VideoInfo(float(rate), count or self._demux_count(), first.height, first.width, name))
 
@@ -302,7 +305,7 @@ class _PyAVVideo(VideoSource):
     def _rgb(self, frame: av.VideoFrame) -> Tensor:
         """uint8 ``(3, H, W)``; a frame of another size (a mid-stream resolution change) is rescaled."""
         height, width = self._info.height, self._info.width
-        if frame.format.name == self._planar_format and (frame.height, frame.width) == (height, width):
+        if (frame.height, frame.width) == (height, width) and _colour_kind(frame) == self._planar_kind:
             return _planar_rgb(frame)
         return _packed_rgb(frame, height, width)
 
@@ -323,10 +326,10 @@ class _PyAVVideo(VideoSource):
         self._set_count(len(timestamps))
 
     def _seekable(self) -> bool:
-        """Whether frames can be found by pts (demuxing the file first when no scan came before)."""
+        """Whether frames can be found by seeking to pts (demuxing the file first when no scan came before)."""
         if self._timestamps is None:
             self._index_packets()
-        return None not in self._timestamps and len(set(self._timestamps)) == len(self._timestamps)
+        return self._seeks_land and None not in self._timestamps and len(set(self._timestamps)) == len(self._timestamps)
 
     def _keyframe_before(self) -> list[int]:
         """For every frame, the index of the keyframe that decoding it starts from."""
@@ -375,6 +378,12 @@ class _PyAVVideo(VideoSource):
                     # frame's pts can pass the dts of the next keyframe, which would then skip the frame.
                     container.seek(timestamps[keyframe_before[target]], backward=True, stream=stream)
                     decoded, current = self._decode(container), -1
+                    first = next(decoded, None)
+                    if first is None or position.get(first.pts, target + 1) > keyframe_before[target]:
+                        # the seek passed its keyframe (inexact in MPEG-TS): only decoding from the start is sure
+                        self._seeks_land = False
+                        return self._read_sequentially(indices)
+                    decoded = itertools.chain((first,), decoded)
                 for frame in decoded:
                     current = position.get(frame.pts, current)
                     if current >= target:
@@ -482,14 +491,23 @@ def _planar_rgb(frame: av.VideoFrame) -> Tensor:
     return rgb
 
 
+def _colour_kind(frame: av.VideoFrame) -> tuple:
+    """What FFmpeg's conversion of ``frame`` to RGB depends on besides its size: format and colour tags."""
+    return frame.format.name, frame.colorspace, frame.color_range
+
+
 def _planar_conversion_is_exact(frame: av.VideoFrame) -> bool:
-    """Whether FFmpeg converts frames of this format, size and colour range to planar RGB exactly as to
+    """Whether FFmpeg converts frames of this format, size and colour tags to planar RGB exactly as to
     packed RGB, tried on one frame of random pixels.
 
     The planar path saves the (3, H, W) transposition of packed pixels, ~0.7 ms per 640x480 frame and
     ~11 ms per 1920x1440 one here, but is not exact everywhere: yuv420p frames whose width lies 2-8 past a
-    multiple of 16 lose their last columns (FFmpeg 7 in PyAV 18), and 10-bit formats are dithered apart.
+    multiple of 16 lose their last columns (FFmpeg 7 in PyAV 18), and formats deeper than 8 bits are
+    dithered apart at some sizes (odd-sized 10-bit 4:2:0), which random bytes, mostly out of their range,
+    would not show: those always take the packed path.
     """
+    if any(component.bits > 8 for component in frame.format.components):
+        return False
     try:
         probe = av.VideoFrame(frame.width, frame.height, frame.format.name)
         probe.colorspace, probe.color_range = frame.colorspace, frame.color_range

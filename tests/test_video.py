@@ -215,10 +215,52 @@ def test_frames_convert_through_planar_rgb_only_where_that_is_exact(tmp_path, wi
     path = tmp_path / f"noise_{width}.mkv"
     write_video(noise, path, crf=18)
     with open_video(path) as source:
-        assert (source._planar_format == "yuv420p") is planar
+        assert (source._planar_kind is not None) is planar
         _, decoded = scan(source, 1)
         read = source.read([4, 1])
     with av.open(str(path)) as container:
         packed = [frame.to_ndarray(format="rgb24") for frame in container.decode(video=0)]
     expected = torch.from_numpy(np.stack(packed)).permute(0, 3, 1, 2)
     assert torch.equal(decoded, expected) and torch.equal(read, expected[[4, 1]])
+
+
+def decode_packed(path) -> torch.Tensor:
+    """Every frame through FFmpeg's packed RGB, the conversion that reads must match."""
+    with av.open(str(path)) as container:
+        packed = [frame.to_ndarray(format="rgb24") for frame in container.decode(video=0)]
+    return torch.from_numpy(np.stack(packed)).permute(0, 3, 1, 2)
+
+
+def test_frames_deeper_than_8_bits_take_the_exact_packed_path(tmp_path):
+    # odd-sized 10-bit 4:2:0 converts to planar RGB +-1 apart from packed; random bytes, mostly out of the
+    # 10-bit range, would clip both ways to the same pixels and pass a probe
+    path = tmp_path / "ten_bit.mkv"
+    noise = np.random.default_rng(1).integers(0, 256, (3, 49, 161, 3), dtype=np.uint8)
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("ffv1", rate=10)
+        stream.width, stream.height, stream.pix_fmt = 161, 49, "yuv420p10le"
+        for image in noise:
+            frame = av.VideoFrame.from_ndarray(image, format="rgb24").reformat(format="yuv420p10le")
+            container.mux(stream.encode(frame))
+        container.mux(stream.encode())
+    with open_video(path) as source:
+        assert source._planar_kind is None
+        read = source.read([2, 0])
+    assert torch.equal(read, decode_packed(path)[[2, 0]])
+
+
+def test_reads_fall_back_to_decoding_from_the_start_where_seeks_pass_their_keyframe(frames, tmp_path):
+    # MPEG-TS seeks land by byte position: with open GOPs and B-frames they can pass the keyframe asked for
+    path = tmp_path / "open_gop.ts"
+    options = {"bf": "3", "g": "10", "x264-params": "open-gop=1:keyint=10:min-keyint=3"}
+    write_video(frames, path, crf=12, options=options)
+    expected = decode_packed(path)
+    wanted = [31, 5, 22, 38]
+    with open_video(path) as fresh:
+        assert torch.equal(fresh.read(wanted), expected[wanted])  # no scan first: demuxed timestamps
+    with open_video(path) as source:
+        _, decoded = scan(source, 1)
+        assert torch.equal(decoded, expected)
+        assert torch.equal(source.read(wanted), expected[wanted])
+        assert not source._seeks_land
+        assert torch.equal(source.read([7]), expected[[7]])
