@@ -141,12 +141,13 @@ class VideoSource:
         """:meth:`_read` of each of :meth:`_groups`, the groups at once, each on a watched thread of its own.
 
         One decoder per torch thread of the caller: one in a DataLoader worker, whose torch has one thread.
+        Decoders of groups read at once get one FFmpeg thread each: the groups are the parallelism.
         """
         workers = torch.get_num_threads()
         groups = _first(self._watched(lambda: iter((self._groups(indices, workers),))))
 
         def read_group(group: list[int]) -> dict[int, Tensor]:
-            return _first(self._watched(lambda: iter((self._read(group),))))
+            return _first(self._watched(lambda: iter((self._read(group, len(groups) > 1),))))
 
         if len(groups) == 1:
             return read_group(groups[0])
@@ -176,8 +177,9 @@ class VideoSource:
         """``(index, uint8 (3, H, W))`` of every ``interval``-th frame; updates the count at the end."""
         raise NotImplementedError
 
-    def _read(self, indices: list[int]) -> dict[int, Tensor]:
-        """uint8 ``(3, H, W)`` of each sorted, unique index; an index that cannot be decoded is left out."""
+    def _read(self, indices: list[int], concurrent: bool = False) -> dict[int, Tensor]:
+        """uint8 ``(3, H, W)`` of each sorted, unique index; an index that cannot be decoded is left out.
+        ``concurrent``: other groups of the same read decode at the same time."""
         raise NotImplementedError
 
     def _set_count(self, num_frames: int) -> None:
@@ -249,7 +251,7 @@ class _TensorVideo(VideoSource):
         for index in range(0, self._frames.shape[0], interval):
             yield index, self._frames[index]
 
-    def _read(self, indices: list[int]) -> dict[int, Tensor]:
+    def _read(self, indices: list[int], concurrent: bool = False) -> dict[int, Tensor]:
         return {index: self._frames[index] for index in indices}
 
 
@@ -278,8 +280,8 @@ class _PyAVVideo(VideoSource):
         name = os.path.basename(path)
         super().__init__(VideoInfo(float(rate), count or self._demux_count(), first.height, first.width, name))
 
-    def _open(self) -> av.container.InputContainer:
-        """Open the file with threaded decoding of its first video stream."""
+    def _open(self, one_thread: bool = False) -> av.container.InputContainer:
+        """Open the file with threaded decoding of its first video stream (one FFmpeg thread if ``one_thread``)."""
         try:
             container = av.open(self._path)
         except (av.FFmpegError, UnicodeDecodeError) as error:
@@ -289,8 +291,8 @@ class _PyAVVideo(VideoSource):
             raise VideoReadError(f"{self._path}: the file has no video stream")
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"
-        if self._threads is not None:
-            stream.thread_count = self._threads
+        if one_thread or self._threads is not None:
+            stream.thread_count = 1 if one_thread else self._threads
         return container
 
     def _decode(self, container: av.container.InputContainer) -> Iterator[av.VideoFrame]:
@@ -359,14 +361,14 @@ class _PyAVVideo(VideoSource):
         late = [index for index in indices if index >= len(keyframe_before)]  # past the end: left out by _read
         return [sorted(group + (late if number == 0 else [])) for number, group in enumerate(groups)]
 
-    def _read(self, indices: list[int]) -> dict[int, Tensor]:
+    def _read(self, indices: list[int], concurrent: bool = False) -> dict[int, Tensor]:
         if not self._seekable():
-            return self._read_sequentially(indices)
+            return self._read_sequentially(indices, concurrent)
         timestamps = self._timestamps
         position = {pts: index for index, pts in enumerate(timestamps)}
         keyframe_before = self._keyframe_before()
         found: dict[int, Tensor] = {}
-        with self._open() as container:
+        with self._open(one_thread=concurrent) as container:
             stream = container.streams.video[0]
             decoded, current = None, -1  # frame iterator and index of the frame it produced last
             for target in indices:
@@ -382,7 +384,7 @@ class _PyAVVideo(VideoSource):
                     if first is None or position.get(first.pts, target + 1) > keyframe_before[target]:
                         # the seek passed its keyframe (inexact in MPEG-TS): only decoding from the start is sure
                         self._seeks_land = False
-                        return self._read_sequentially(indices)
+                        return self._read_sequentially(indices, concurrent)
                     decoded = itertools.chain((first,), decoded)
                 for frame in decoded:
                     current = position.get(frame.pts, current)
@@ -392,10 +394,10 @@ class _PyAVVideo(VideoSource):
                     found[target] = self._rgb(frame)
         return found
 
-    def _read_sequentially(self, indices: list[int]) -> dict[int, Tensor]:
+    def _read_sequentially(self, indices: list[int], concurrent: bool = False) -> dict[int, Tensor]:
         """Decode from the start up to the last index: for streams whose frames carry no usable pts."""
         wanted, found = set(indices), {}
-        with self._open() as container:
+        with self._open(one_thread=concurrent) as container:
             for index, frame in enumerate(self._decode(container)):
                 if index in wanted:
                     found[index] = self._rgb(frame)
@@ -461,7 +463,7 @@ class _DecordVideo(VideoSource):
                 yield index, torch.from_numpy(frame.asnumpy()).permute(2, 0, 1)
         self._set_count(count)
 
-    def _read(self, indices: list[int]) -> dict[int, Tensor]:
+    def _read(self, indices: list[int], concurrent: bool = False) -> dict[int, Tensor]:
         reader = self._open()
         found = {}
         for index in indices:
