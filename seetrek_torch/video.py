@@ -265,7 +265,7 @@ class _PyAVVideo(VideoSource):
         # demuxing on the first read when no scan came first.
         self._timestamps: list[int] | None = None
         self._keyframes: list[bool] | None = None
-        self._seeks_land = True  # False once a seek has landed past its keyframe (MPEG-TS): decode from the start
+        self._seeks_land = True  # False once a seek landed past its keyframe (MPEG-TS): reads decode from the start
         with self._open() as container:
             stream = container.streams.video[0]
             rate = stream.average_rate or stream.guessed_rate or stream.base_rate
@@ -331,7 +331,8 @@ class _PyAVVideo(VideoSource):
         """Whether frames can be found by seeking to pts (demuxing the file first when no scan came before)."""
         if self._timestamps is None:
             self._index_packets()
-        return self._seeks_land and None not in self._timestamps and len(set(self._timestamps)) == len(self._timestamps)
+        timestamps = self._timestamps
+        return self._seeks_land and None not in timestamps and len(set(timestamps)) == len(timestamps)
 
     def _keyframe_before(self) -> list[int]:
         """For every frame, the index of the keyframe that decoding it starts from."""
