@@ -179,7 +179,9 @@ class VideoSource:
 
     def _read(self, indices: list[int], concurrent: bool = False) -> dict[int, Tensor]:
         """uint8 ``(3, H, W)`` of each sorted, unique index; an index that cannot be decoded is left out.
-        ``concurrent``: other groups of the same read decode at the same time."""
+
+        ``concurrent``: other groups of the same read decode at the same time.
+        """
         raise NotImplementedError
 
     def _set_count(self, num_frames: int) -> None:
@@ -291,8 +293,9 @@ class _PyAVVideo(VideoSource):
             raise VideoReadError(f"{self._path}: the file has no video stream")
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"
-        if one_thread or self._threads is not None:
-            stream.thread_count = 1 if one_thread else self._threads
+        threads = 1 if one_thread else self._threads
+        if threads is not None:
+            stream.thread_count = threads
         return container
 
     def _decode(self, container: av.container.InputContainer) -> Iterator[av.VideoFrame]:
