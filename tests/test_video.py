@@ -208,6 +208,13 @@ def test_truncated_file_reports_the_decoded_count(frames, tmp_path):
             assert source.read([decoded - 1]).shape == (1, 3, HEIGHT, WIDTH)
 
 
+def decode_packed(path) -> torch.Tensor:
+    """Every frame through FFmpeg's packed RGB, the conversion that reads must match."""
+    with av.open(str(path)) as container:
+        packed = [frame.to_ndarray(format="rgb24") for frame in container.decode(video=0)]
+    return torch.from_numpy(np.stack(packed)).permute(0, 3, 1, 2)
+
+
 @pytest.mark.parametrize("width, planar", [(160, True), (162, False)])
 def test_frames_convert_through_planar_rgb_only_where_that_is_exact(tmp_path, width, planar):
     # FFmpeg's planar RGB drops the last columns of yuv420p frames 2-8 pixels past a multiple of 16 wide
@@ -218,17 +225,8 @@ def test_frames_convert_through_planar_rgb_only_where_that_is_exact(tmp_path, wi
         assert (source._planar_kind is not None) is planar
         _, decoded = scan(source, 1)
         read = source.read([4, 1])
-    with av.open(str(path)) as container:
-        packed = [frame.to_ndarray(format="rgb24") for frame in container.decode(video=0)]
-    expected = torch.from_numpy(np.stack(packed)).permute(0, 3, 1, 2)
+    expected = decode_packed(path)
     assert torch.equal(decoded, expected) and torch.equal(read, expected[[4, 1]])
-
-
-def decode_packed(path) -> torch.Tensor:
-    """Every frame through FFmpeg's packed RGB, the conversion that reads must match."""
-    with av.open(str(path)) as container:
-        packed = [frame.to_ndarray(format="rgb24") for frame in container.decode(video=0)]
-    return torch.from_numpy(np.stack(packed)).permute(0, 3, 1, 2)
 
 
 def test_frames_deeper_than_8_bits_take_the_exact_packed_path(tmp_path):
