@@ -83,7 +83,8 @@ class VideoSource:
         """Stream every ``interval``-th frame (indices 0, interval, 2 interval, ...) in chunks.
 
         Only one chunk is held at a time. A scan that runs to the end sets ``info.num_frames`` to the
-        number of frames actually decoded.
+        number of frames actually decoded (where frames are known by their pts, the decoder skips those
+        that are neither sampled nor referenced by others; they count as decoded).
 
         Args:
             interval: the sampling step N, >= 1.
@@ -320,22 +321,65 @@ class _PyAVVideo(VideoSource):
             return sum(1 for packet in _demux(container) if packet.size)
 
     def _scan(self, interval: int) -> Iterator[tuple[int, Tensor]]:
+        after = -1  # frames up to this index were yielded already
+        if interval > 1 and self._timestamps_identify_frames():
+            after = yield from self._scan_skipping(interval)
+            if after is None:
+                return
+            warnings.warn(f"{self._path}: a decoded frame's timestamp is not among its packets'; the scan "
+                          f"goes on decoding every frame", stacklevel=3)
         timestamps, keyframes = [], []
         with self._open() as container:
             for index, frame in enumerate(self._decode(container)):
                 timestamps.append(frame.pts)
                 keyframes.append(bool(frame.key_frame))
-                if index % interval == 0:
+                if index % interval == 0 and index > after:
                     yield index, self._rgb(frame)
         self._timestamps, self._keyframes = timestamps, keyframes
         self._set_count(len(timestamps))
 
-    def _seekable(self) -> bool:
-        """Whether frames can be found by seeking to pts (demuxing the file first when no scan came before)."""
+    def _scan_skipping(self, interval: int) -> Iterator[tuple[int, Tensor]]:
+        """The scan for frames known by their packets' pts: the decoder skips the frames that neither are
+        sampled nor serve as references (a third of an x264 stream with B-frames; 2-minute 640x480 walk at
+        N = 4: 3.8 against 4.7 CPU-s). Each frame's index is the rank of its pts.
+
+        Frames skipped on purpose count as decoded. Returns None when done, or the last index yielded
+        once a decoded frame carries a pts no packet has (the caller then scans every frame).
+        """
+        position = {pts: index for index, pts in enumerate(self._timestamps)}
+        last, yielded = -1, -1  # the highest index decoded or skipped on purpose, and yielded
+        with self._open() as container:
+            context = container.streams.video[0].codec_context
+            try:
+                for packet in _demux(container):
+                    index = position.get(packet.pts) if packet.size else None
+                    skippable = index is not None and index % interval != 0 and not packet.is_keyframe
+                    context.skip_frame = "NONREF" if skippable else "DEFAULT"
+                    last = max(last, index) if skippable else last
+                    for frame in packet.decode():
+                        _beat()
+                        index = position.get(frame.pts)
+                        if index is None:
+                            return yielded
+                        last = max(last, index)
+                        if index % interval == 0:
+                            yield index, self._rgb(frame)
+                            yielded = index
+            except av.FFmpegError as error:
+                warnings.warn(f"{self._path}: decoding stopped early ({error})", stacklevel=3)
+        self._set_count(last + 1)
+        return None
+
+    def _timestamps_identify_frames(self) -> bool:
+        """Whether every frame has a pts of its own (demuxing the file first when no scan came before)."""
         if self._timestamps is None:
             self._index_packets()
         timestamps = self._timestamps
-        return self._seeks_land and None not in timestamps and len(set(timestamps)) == len(timestamps)
+        return None not in timestamps and len(set(timestamps)) == len(timestamps)
+
+    def _seekable(self) -> bool:
+        """Whether frames can be found by seeking to pts."""
+        return self._timestamps_identify_frames() and self._seeks_land
 
     def _keyframe_before(self) -> list[int]:
         """For every frame, the index of the keyframe that decoding it starts from."""

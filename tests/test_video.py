@@ -247,6 +247,39 @@ def test_frames_deeper_than_8_bits_take_the_exact_packed_path(tmp_path):
     assert torch.equal(read, decode_packed(path)[[2, 0]])
 
 
+def non_reference_frames(path) -> int:
+    """Frames FFmpeg leaves out of a decode told to skip non-reference frames."""
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        stream.codec_context.skip_frame = "NONREF"
+        return stream.frames - sum(1 for _ in container.decode(stream))
+
+
+@pytest.mark.parametrize("threads", [1, None])
+@pytest.mark.parametrize("interval", [4, 3])
+def test_scans_skipping_unsampled_non_reference_frames_decode_the_same_frames(clip, threads, interval):
+    assert non_reference_frames(clip) >= 4  # B-frames: there is something to skip
+    expected = decode_packed(clip)
+    with open_video(clip, reader="pyav", decoder_threads=threads) as source:
+        indices, decoded = scan(source, interval, chunk_size=3)
+        assert source.info.num_frames == NUM_FRAMES  # frames skipped on purpose count as decoded
+        assert torch.equal(source.read([37, 2]), expected[[37, 2]])
+    assert torch.equal(indices, torch.arange(0, NUM_FRAMES, interval))
+    assert torch.equal(decoded, expected[::interval])
+
+
+def test_a_frame_of_unknown_pts_turns_the_scan_to_decoding_every_frame(clip):
+    expected = decode_packed(clip)
+    with open_video(clip, reader="pyav") as source:
+        assert source._timestamps_identify_frames()
+        source._timestamps[20] += 1  # frame 20's pts is no longer among the packets'
+        with pytest.warns(UserWarning, match="timestamp is not among its packets"):
+            indices, decoded = scan(source, 4)
+        assert source.info.num_frames == NUM_FRAMES
+    assert torch.equal(indices, torch.arange(0, NUM_FRAMES, 4))
+    assert torch.equal(decoded, expected[::4])
+
+
 def test_reads_fall_back_to_decoding_from_the_start_where_seeks_pass_their_keyframe(frames, tmp_path):
     # MPEG-TS seeks land by byte position: with open GOPs and B-frames they can pass the keyframe asked for
     path = tmp_path / "open_gop.ts"
