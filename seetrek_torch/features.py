@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 from typing import Any, Optional
 
 import torch
@@ -64,7 +65,7 @@ def gaussian_blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
         (B, 1, H, W) blurred.
     """
     radius = math.ceil(2 * sigma)
-    weights = get_gaussian_kernel1d(2 * radius + 1, sigma).flatten().tolist()
+    weights = _gaussian_weights(radius, sigma)
     h, w = image.shape[-2:]
     padded = F.pad(image, (radius, radius, 0, 0), mode="reflect")
     rows = padded[..., :, :w] * weights[0]
@@ -75,6 +76,28 @@ def gaussian_blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
     for i, weight in enumerate(weights[1:], start=1):
         out.add_(padded[..., i : i + h, :], alpha=weight)
     return out
+
+
+@lru_cache(maxsize=8)
+def _gaussian_weights(radius: int, sigma: float) -> tuple[float, ...]:
+    """Kornia's normalised Gaussian taps (2 radius + 1), made once per setting (a fifth of a blur's time)."""
+    return tuple(get_gaussian_kernel1d(2 * radius + 1, sigma).flatten().tolist())
+
+
+def _interior_response(grey: torch.Tensor, k: float, radius: int, border: int) -> torch.Tensor:
+    """:func:`harris_response` where :func:`detect_corners` reads it, zero in the rest of its ``border``.
+
+    The response is computed on the frame less the border, keeping the margin that the gradient and the
+    window reach into, so every pixel from ``border`` inwards has exactly the full frame's value; a sixth
+    less work at odometry size.
+    """
+    h, w = grey.shape[-2:]
+    crop = border - radius - 1
+    if crop <= 0 or min(h, w) - 2 * crop <= 2 * (radius + 1):
+        return harris_response(grey, k, radius)
+    response = grey.new_zeros(grey.shape)
+    response[..., crop : h - crop, crop : w - crop] = harris_response(grey[..., crop : h - crop, crop : w - crop], k, radius)
+    return response
 
 
 def detect_corners(
@@ -202,15 +225,17 @@ def describe(smoothed: torch.Tensor, keypoints: torch.Tensor, angles: torch.Tens
     margin = int(patterns.abs().max())
     flat = F.pad(smoothed, (margin,) * 4, mode="replicate").flatten(1)
     stride = w + 2 * margin
-    table = (patterns[..., 1] * stride + patterns[..., 0]).flatten(1)
+    # per angle bin, the offsets of every pair's first points, then of their second points: the two
+    # looked-up halves compare as contiguous rows; int32 offsets halve the index's memory traffic
+    table = (patterns[..., 1] * stride + patterns[..., 0]).transpose(1, 2).flatten(1).int()
     which = torch.round(angles * (bins / (2 * math.pi))).long() % bins
     centre = keypoints.round().long()
-    base = (centre[..., 1].clamp(0, h - 1) + margin) * stride + centre[..., 0].clamp(0, w - 1) + margin
+    base = ((centre[..., 1].clamp(0, h - 1) + margin) * stride + centre[..., 0].clamp(0, w - 1) + margin).int()
     descriptors = torch.empty(bsz, n, bits)
     for b in range(bsz):
         index = table.index_select(0, which[b]).add_(base[b, :, None]).view(-1)
-        values = flat[b].index_select(0, index).view(n, bits, 2)
-        descriptors[b] = values[..., 0] < values[..., 1]
+        values = flat[b].index_select(0, index).view(n, 2, bits)
+        descriptors[b] = values[:, 0] < values[:, 1]
     return descriptors.mul_(2).sub_(1)
 
 
@@ -253,7 +278,7 @@ class BinaryFeatures(torch.nn.Module):
         c = self.conf
         # frame by frame: the full-size passes of the response and the blur then stay in cache
         frames = grey.split(1)
-        response = torch.cat([harris_response(g, c["harris_k"], c["window_radius"]) for g in frames])
+        response = torch.cat([_interior_response(g, c["harris_k"], c["window_radius"], c["border"]) for g in frames])
         keypoints, scores, mask = detect_corners(response, c["max_keypoints"], c["cell"], c["border"], c["threshold"])
         smoothed = torch.cat([gaussian_blur(g, c["blur_sigma"]) for g in frames])
         angles = _orientation(smoothed, keypoints, c["orientation_radius"])

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from seetrek_torch.analysis import grey_frames
-from seetrek_torch.features import BinaryFeatures
+from seetrek_torch.features import BinaryFeatures, _interior_response, detect_corners, harris_response
 from seetrek_torch.odometry import Odometry, StepStatus, match_features
 
 skdata = pytest.importorskip("skimage.data")
@@ -35,6 +35,19 @@ def test_features_shapes_and_binary_descriptors(features):
     # same image twice: every keypoint matches itself
     pairs = match_features(out["descriptors"][0], out["descriptors"][1], 0.95, 0.25)
     assert len(pairs) > 900 and bool((pairs[:, 0] == pairs[:, 1]).all())
+
+
+@pytest.mark.parametrize("size", [(360, 480), (40, 50)])
+def test_keypoints_read_a_response_equal_to_the_full_frames(size):
+    # the response is computed on the frame less the border that detect_corners ignores; from the
+    # border inwards it must be the full frame's, bit for bit (a 40x50 frame is too small to crop)
+    grey = grey_frames(torch.tensor(skdata.astronaut()).permute(2, 0, 1)[None], size)
+    border, radius = 18, 2
+    inner = (..., slice(border, size[0] - border), slice(border, size[1] - border))
+    full = harris_response(grey, 0.04, radius)
+    assert torch.equal(_interior_response(grey, 0.04, radius, border)[inner], full[inner])
+    assert torch.equal(detect_corners(_interior_response(grey, 0.04, radius, border), 300, 8, border)[0],
+                       detect_corners(full, 300, 8, border)[0])
 
 
 def test_blank_frame_has_no_keypoints(features):
