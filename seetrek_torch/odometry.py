@@ -32,8 +32,8 @@ def match_features(desc1: torch.Tensor, desc2: torch.Tensor, ratio: float, max_h
     The matches of Kornia's ``match_smnn`` (tested against it), computed from one bfloat16 product:
     for +-1 descriptors the dot products are even integers of at most D = 256 in size, exact in bfloat16,
     and ``|a - b|^2 = 2 D - 2 a.b``. Kornia's matcher sorts full distance rows with ``topk`` and costs
-    ~15 ms for 700 x 700 descriptors here; max passes over the product, with the best entries masked
-    in place for the second best, cost ~2 ms.
+    ~15 ms for 700 x 700 descriptors here; max passes over the product in int16, with the best entries
+    masked in place for the second best, cost ~1.5 ms (~1.9 in float32).
 
     Args:
         desc1: (N1, D) +-1 descriptors; desc2: (N2, D).
@@ -53,15 +53,18 @@ def match_features(desc1: torch.Tensor, desc2: torch.Tensor, ratio: float, max_h
     size = -(-max(n1, n2) // 128) * 128
     padded1 = F.pad(desc1.bfloat16(), (0, 0, 0, size - n1))
     padded2 = F.pad(desc2.bfloat16(), (0, 0, 0, size - n2))
-    similarity = (padded1 @ padded2.T)[:n1, :n2].float()
+    # int16 holds the products exactly, and its reductions take half to two thirds of float32's time
+    similarity = (padded1 @ padded2.T)[:n1, :n2].to(torch.int16)
     rows, cols = torch.arange(desc1.shape[0]), torch.arange(desc2.shape[0])
     best1, nearest2 = similarity.max(dim=1)
     best2, nearest1 = similarity.max(dim=0)
-    similarity[rows, nearest2] = float("-inf")
+    lowest = torch.iinfo(torch.int16).min
+    similarity[rows, nearest2] = lowest
     second1 = similarity.amax(dim=1)
     similarity[rows, nearest2] = best1
-    similarity[nearest1, cols] = float("-inf")
+    similarity[nearest1, cols] = lowest
     second2 = similarity.amax(dim=0)
+    best1, second1, best2, second2 = best1.float(), second1.float(), best2.float(), second2.float()
 
     def passes(best: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
         # ratio test on distances, squared on both sides: d_best^2 <= ratio^2 d_second^2

@@ -42,6 +42,7 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + math.sin(theta) * k + (1 - math.cos(theta)) * (k @ k)
 
 
+_AXES = np.eye(3)
 # exp(+eps e_i) for i = 0, 1, 2, then exp(-eps e_i): the rotation perturbations of the Jacobian
 _ROTATION_STEPS = np.stack([_rodrigues(step) for step in np.concatenate([np.eye(3), -np.eye(3)]) * _EPS])
 
@@ -62,15 +63,20 @@ def _sampson(rotation: np.ndarray, direction: np.ndarray, h1: np.ndarray, h2: np
     line2 = h1 @ np.swapaxes(e, -1, -2)  # E x1
     line1 = h2 @ e  # E^T x2
     numerator = (h2 * line2).sum(-1)
-    scale = np.sqrt(np.square(line2[..., :2]).sum(-1) + np.square(line1[..., :2]).sum(-1))
+    scale = np.sqrt((line2[..., 0] ** 2 + line2[..., 1] ** 2) + (line1[..., 0] ** 2 + line1[..., 1] ** 2))
     return numerator / np.maximum(scale, 1e-15)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of two 3-vectors, the same values at a tenth of its call overhead."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _tangent_basis(direction: np.ndarray) -> np.ndarray:
     """(3, 2) orthonormal basis of the plane orthogonal to the unit vector ``direction``."""
-    first = np.cross(direction, np.eye(3)[np.argmin(np.abs(direction))])
-    first /= np.linalg.norm(first)
-    return np.stack([first, np.cross(direction, first)], axis=1)
+    first = _cross(direction, _AXES[np.argmin(np.abs(direction))])
+    first /= math.sqrt(float(first @ first))
+    return np.stack([first, _cross(direction, first)], axis=1)
 
 
 def _median(values: np.ndarray) -> float:
