@@ -184,18 +184,20 @@ def batched_nms(boxes: torch.Tensor, scores: torch.Tensor, groups: torch.Tensor,
 
 def _decode_raw(pred: torch.Tensor, confidence: float, iou: float, max_det: int) -> list[Detections]:
     batch = pred.shape[0]
-    rows = pred.float().transpose(1, 2)
-    scores, classes = rows[..., 4:].max(dim=2)
-    image, anchor = torch.nonzero(scores > confidence, as_tuple=True)
-    scores, classes = scores[image, anchor], classes[image, anchor]
-    centre, extent = rows[image, anchor, :2], rows[image, anchor, 2:4]
+    pred = pred.float()
+    # the best class of the anchors above the threshold only: amax over all anchors is a quarter of the
+    # time of max with indices, and argmax, like max, picks the first class of ties
+    image, anchor = torch.nonzero(pred[:, 4:].amax(dim=1) > confidence, as_tuple=True)
+    rows = pred[image, :, anchor]  # (n, 4 + C)
+    scores, classes = rows[:, 4:].max(dim=1)
+    centre, extent = rows[:, :2], rows[:, 2:4]
     boxes = torch.cat([centre - extent / 2, centre + extent / 2], dim=1)
     # Bounds the NMS cost when a low confidence lets most anchors through.
     if scores.numel() > _MAX_NMS * batch:
         top = scores.topk(_MAX_NMS * batch).indices
         image, scores, classes, boxes = image[top], scores[top], classes[top], boxes[top]
     # One NMS call for the whole batch: the group id separates images as well as classes.
-    groups = image * (rows.shape[2] - 4) + classes
+    groups = image * (pred.shape[1] - 4) + classes
     kept = batched_nms(boxes, scores, groups, iou)
     per_image = [kept[image[kept] == b][:max_det] for b in range(batch)]
     return [Detections(boxes[k], scores[k], classes[k]) for k in per_image]
@@ -394,14 +396,15 @@ class Detector:
         # Frame by frame: on this CPU a batch of one costs no more per frame than a batch of eight, the
         # session's arena then holds one frame's activations, and a 1920x1440 chunk is never converted
         # to float at once (265 MB for eight frames).
-        with self._runtime() as runtime:
-            outputs = [self._forward(runtime, frame.cpu()) for frame in frames.split(1)]
-        _, scale, pad = outputs[0]
-        predictions = torch.cat([output for output, _, _ in outputs])
-        found = decode_predictions(predictions, self.confidence, self.iou, end2end=runtime.end2end)
+        # Each frame's predictions are decoded on their own: concatenating a chunk's would copy 2 MB a frame.
         shape = tuple(frames.shape[-2:])
-        for one in found:
-            one.boxes = unletterbox_boxes(one.boxes, scale, pad, shape)
+        found = []
+        with self._runtime() as runtime:
+            for frame in frames.split(1):
+                output, scale, pad = self._forward(runtime, frame.cpu())
+                (one,) = decode_predictions(output, self.confidence, self.iou, end2end=runtime.end2end)
+                one.boxes = unletterbox_boxes(one.boxes, scale, pad, shape)
+                found.append(one)
         return found
 
     def class_sets(self, frames: torch.Tensor) -> list[frozenset[str]]:
