@@ -16,13 +16,22 @@ __all__ = ["BinaryFeatures", "harris_response", "gaussian_blur", "detect_corners
 
 def _box_sum(x: torch.Tensor, radius: int) -> torch.Tensor:
     """Sum over a (2r+1)^2 window with zero padding: in-place shifted adds, which beat CPU pooling,
-    convolution and padded copies here."""
-    rows = x.clone()
-    for i in range(1, radius + 1):
+    convolution and padded copies here. The first add of each direction writes a new tensor instead of
+    adding into a copy (the same sums, one pass fewer)."""
+    if radius < 1:
+        return x.clone()
+    rows = torch.empty_like(x)
+    torch.add(x[..., :, 1:], x[..., :, :-1], out=rows[..., :, 1:])
+    rows[..., :, :1] = x[..., :, :1]
+    rows[..., :, :-1] += x[..., :, 1:]
+    for i in range(2, radius + 1):
         rows[..., :, i:] += x[..., :, :-i]
         rows[..., :, :-i] += x[..., :, i:]
-    total = rows.clone()
-    for i in range(1, radius + 1):
+    total = torch.empty_like(rows)
+    torch.add(rows[..., 1:, :], rows[..., :-1, :], out=total[..., 1:, :])
+    total[..., :1, :] = rows[..., :1, :]
+    total[..., :-1, :] += rows[..., 1:, :]
+    for i in range(2, radius + 1):
         total[..., i:, :] += rows[..., :-i, :]
         total[..., :-i, :] += rows[..., i:, :]
     return total
@@ -43,8 +52,9 @@ def harris_response(grey: torch.Tensor, k: float = 0.04, radius: int = 2) -> tor
     Returns:
         (B, 1, H, W) response, zero on the one-pixel border.
     """
-    gx = F.pad(grey[..., :, 2:] - grey[..., :, :-2], (1, 1, 0, 0))
-    gy = F.pad(grey[..., 2:, :] - grey[..., :-2, :], (0, 0, 1, 1))
+    gx, gy = torch.zeros_like(grey), torch.zeros_like(grey)  # central differences, zero on the border
+    torch.sub(grey[..., :, 2:], grey[..., :, :-2], out=gx[..., :, 1:-1])
+    torch.sub(grey[..., 2:, :], grey[..., :-2, :], out=gy[..., 1:-1, :])
     a = _box_sum(gx * gx, radius)
     b = _box_sum(gy * gy, radius)
     c = _box_sum(gx.mul_(gy), radius)
