@@ -299,14 +299,30 @@ class _PyAVVideo(VideoSource):
             stream.thread_count = threads
         return container
 
-    def _decode(self, container: av.container.InputContainer) -> Iterator[av.VideoFrame]:
-        """Decoded frames until the end, or until the first damaged packet of a truncated or corrupt file."""
+    def _decode(self, container: av.container.InputContainer,
+                skippable: Callable[[av.Packet], bool] | None = None) -> Iterator[av.VideoFrame]:
+        """Decoded frames until the end, or until the first damaged packet of a truncated or corrupt file.
+
+        ``skippable(packet)``: whether the decoder may skip the packet's frame if no other frame
+        references it (FFmpeg's ``skip_frame``, set packet by packet).
+        """
+        stream = container.streams.video[0]
         try:
-            for frame in container.decode(container.streams.video[0]):
+            if skippable is None:
+                frames = container.decode(stream)
+            else:
+                frames = self._decode_packets(_demux(container), stream.codec_context, skippable)
+            for frame in frames:
                 _beat()
                 yield frame
         except av.FFmpegError as error:
             warnings.warn(f"{self._path}: decoding stopped early ({error})", stacklevel=3)
+
+    @staticmethod
+    def _decode_packets(packets: Iterator[av.Packet], context, skippable: Callable[[av.Packet], bool]):
+        for packet in packets:
+            context.skip_frame = "NONREF" if skippable(packet) else "DEFAULT"
+            yield from packet.decode()
 
     def _rgb(self, frame: av.VideoFrame) -> Tensor:
         """uint8 ``(3, H, W)``; a frame of another size (a mid-stream resolution change) is rescaled."""
@@ -348,25 +364,24 @@ class _PyAVVideo(VideoSource):
         """
         position = {pts: index for index, pts in enumerate(self._timestamps)}
         last, yielded = -1, -1  # the highest index decoded or skipped on purpose, and yielded
+
+        def skippable(packet: av.Packet) -> bool:
+            nonlocal last
+            index = position.get(packet.pts) if packet.size else None
+            if index is None or index % interval == 0 or packet.is_keyframe:
+                return False
+            last = max(last, index)
+            return True
+
         with self._open() as container:
-            context = container.streams.video[0].codec_context
-            try:
-                for packet in _demux(container):
-                    index = position.get(packet.pts) if packet.size else None
-                    skippable = index is not None and index % interval != 0 and not packet.is_keyframe
-                    context.skip_frame = "NONREF" if skippable else "DEFAULT"
-                    last = max(last, index) if skippable else last
-                    for frame in packet.decode():
-                        _beat()
-                        index = position.get(frame.pts)
-                        if index is None:
-                            return yielded
-                        last = max(last, index)
-                        if index % interval == 0:
-                            yield index, self._rgb(frame)
-                            yielded = index
-            except av.FFmpegError as error:
-                warnings.warn(f"{self._path}: decoding stopped early ({error})", stacklevel=3)
+            for frame in self._decode(container, skippable):
+                index = position.get(frame.pts)
+                if index is None:
+                    return yielded
+                last = max(last, index)
+                if index % interval == 0:
+                    yield index, self._rgb(frame)
+                    yielded = index
         self._set_count(last + 1)
         return None
 

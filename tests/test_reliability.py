@@ -213,8 +213,8 @@ def stalling_decoder(monkeypatch):
     release = threading.Event()
     decode = video_module._PyAVVideo._decode
 
-    def stalling(self, container):
-        for number, frame in enumerate(decode(self, container)):
+    def stalling(self, container, *args):
+        for number, frame in enumerate(decode(self, container, *args)):
             if number == 5 and Path(self._path).name.startswith("stall"):
                 release.wait()
             yield frame
@@ -305,8 +305,8 @@ STALL = """
 import seetrek_torch.video as video
 decode = video._PyAVVideo._decode
 
-def stalling(self, container):
-    for number, frame in enumerate(decode(self, container)):
+def stalling(self, container, *args):
+    for number, frame in enumerate(decode(self, container, *args)):
         if number == 5 and Path(self._path).name.startswith("stall"):
             threading.Event().wait()  # forever
         yield frame
