@@ -5,7 +5,9 @@ frames at 640x480, every 4th frame, 2 cores: PyAV with threaded decoding 0.85 s,
 by index whose groups of pictures (GOPs) decode in parallel, one decoder per torch thread: the 8 keyframes
 of a 2-minute 640x480 walk in ~0.8 s against ~1.3 s with decord (~1.2 s with one decoder), pixel for
 pixel the same frames. Where a seek lands past the keyframe asked for (MPEG-TS seeks by byte position),
-reads decode from the start instead.
+reads decode from the start instead. Where every frame has a pts of its own, PyAV scans let FFmpeg skip
+the frames that are neither sampled nor referenced by others (2-minute walk at N = 4: 2,511 of 3,600
+frames decoded, 5.6 against 6.7 CPU-s).
 ``reader="decord"`` (the reader of MLLM tooling) trusts the container's frame count and loops forever in
 native code on a frame past the real end (dmlc/decord#373) until a scan has measured the count.
 
@@ -319,7 +321,9 @@ class _PyAVVideo(VideoSource):
             warnings.warn(f"{self._path}: decoding stopped early ({error})", stacklevel=3)
 
     @staticmethod
-    def _decode_packets(packets: Iterator[av.Packet], context, skippable: Callable[[av.Packet], bool]):
+    def _decode_packets(packets: Iterator[av.Packet], context: av.codec.context.CodecContext,
+                        skippable: Callable[[av.Packet], bool]) -> Iterator[av.VideoFrame]:
+        """The frames of ``packets``, FFmpeg's ``skip_frame`` set for each packet before it is sent."""
         for packet in packets:
             context.skip_frame = "NONREF" if skippable(packet) else "DEFAULT"
             yield from packet.decode()
