@@ -37,10 +37,10 @@ def test_features_shapes_and_binary_descriptors(features):
     assert len(pairs) > 900 and bool((pairs[:, 0] == pairs[:, 1]).all())
 
 
-@pytest.mark.parametrize("size", [(360, 480), (40, 50)])
+@pytest.mark.parametrize("size", [(360, 480), (40, 50), (36, 48)])
 def test_keypoints_read_a_response_equal_to_the_full_frames(size):
     # the response is computed on the frame less the border that detect_corners ignores; from the
-    # border inwards it must be the full frame's, bit for bit (a 40x50 frame is too small to crop)
+    # border inwards it must be the full frame's, bit for bit (36x48 is too small to crop)
     grey = grey_frames(torch.tensor(skdata.astronaut()).permute(2, 0, 1)[None], size)
     border, radius = 18, 2
     inner = (..., slice(border, size[0] - border), slice(border, size[1] - border))
