@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Union
 
 from .errors import DetectorError, DetectorMissingError, InputError
+from .onnx_rewrite import rewrite_exactly
 
 __all__ = ["DEFAULT_DETECTOR", "default_detector_path", "build_detector", "resolve_detector"]
 
@@ -29,6 +30,8 @@ _WEIGHTS_SHA256 = "9b09cc8bf347f0fc8a5f7657480587f25db09b34bf33b0652110fb03a8ad4
 
 _OPSET = 17
 _IMGSZ = 640
+# the built file's graph: 2 = the exported graph with its channel splits rewritten (onnx_rewrite.py)
+_GRAPH_REVISION = 2
 
 # Run in a child process so that the environment variables take effect even when the caller already
 # imported ultralytics, and so that its logging and files stay out of the caller's process and cwd.
@@ -51,8 +54,9 @@ def _cache_root() -> Path:
 
 
 def default_detector_path() -> Path:
-    """Where the built default detector lives (or will live once built), keyed by the checkpoint hash."""
-    return _cache_root() / "detectors" / f"{DEFAULT_DETECTOR}-{_WEIGHTS_SHA256[:12]}.onnx"
+    """Where the built default detector lives (or will live once built), keyed by the checkpoint hash
+    and the graph revision (a build of an older revision is not reused)."""
+    return _cache_root() / "detectors" / f"{DEFAULT_DETECTOR}-{_WEIGHTS_SHA256[:12]}-r{_GRAPH_REVISION}.onnx"
 
 
 def _source_weights() -> Path:
@@ -100,8 +104,10 @@ def build_detector(force: bool = False) -> Path:
     """Export the default YOLO26n detector to ONNX once and return its path.
 
     The ONNX graph has a dynamic input ``(B, 3, H, W)`` (opset 17, trained at 640), so frames keep
-    their aspect ratio without padding to a square. Returns at once if the file exists, unless
-    ``force``. The file is written atomically, so concurrent builds cannot leave a partial model.
+    their aspect ratio without padding to a square. Its channel splits are then rewritten where that
+    leaves onnxruntime's outputs bit for bit the same on this machine (:mod:`.onnx_rewrite`), which
+    makes the detector ~9% cheaper. Returns at once if the file exists, unless ``force``. The file is
+    written atomically, so concurrent builds cannot leave a partial model.
     """
     target = default_detector_path()
     if target.is_file() and not force:
@@ -112,8 +118,11 @@ def build_detector(force: bool = False) -> Path:
     # The work dir sits beside the target so that os.replace stays on one file system.
     with tempfile.TemporaryDirectory(prefix=".build-", dir=target.parent) as workdir:
         exported = _export(weights, Path(workdir), _cache_root() / "ultralytics")
-        os.replace(exported, target)
-    _log.info("built %s from %s in %.1f s", target, weights, time.perf_counter() - start)
+        rewritten = Path(workdir) / "rewritten.onnx"
+        kept, found = rewrite_exactly(exported, rewritten)
+        os.replace(rewritten, target)
+    _log.info("built %s from %s in %.1f s (%d of %d channel splits rewritten)", target, weights,
+              time.perf_counter() - start, kept, found)
     return target
 
 
