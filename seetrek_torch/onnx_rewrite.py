@@ -45,7 +45,9 @@ def find_channel_splits(model) -> list[ChannelSplit]:
 
     graph = model.graph
     producer = {output: node for node in graph.node for output in node.output}
-    readers = collections.Counter(name for node in graph.node for name in node.input)
+    # a graph output counts as one more reader: the chain that writes it must stay
+    readers = collections.Counter([name for node in graph.node for name in node.input]
+                                  + [output.name for output in graph.output])
     weights = {tensor.name: tensor for tensor in graph.initializer}
     found = []
     for split in graph.node:

@@ -66,6 +66,12 @@ def test_finds_only_ungrouped_convolutions_whose_activation_only_a_split_reads()
     assert [(s.conv, s.split, s.sizes) for s in found] == [("a.conv", "a.split", (16, 16))]
 
 
+def test_a_chain_that_is_also_a_graph_output_is_not_rewritten():
+    model = _model()
+    model.graph.output.append(helper.make_tensor_value_info("a.c", TensorProto.FLOAT, [1, 32, "h", "w"]))
+    assert find_channel_splits(model) == []
+
+
 def test_split_convolutions_computes_the_same_channels_without_a_split():
     model = _model()
     rewritten = split_convolutions(model, find_channel_splits(model))
