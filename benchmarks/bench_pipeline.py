@@ -569,6 +569,9 @@ def _versions() -> dict[str, str]:
             found[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             found[name] = "missing"
+    from seetrek_torch.detector_build import default_detector_path
+
+    found["detector"] = default_detector_path().name  # its name carries the graph revision
     return found
 
 
