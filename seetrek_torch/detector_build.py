@@ -11,6 +11,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 from typing import Union
 
@@ -106,7 +107,8 @@ def build_detector(force: bool = False) -> Path:
     The ONNX graph has a dynamic input ``(B, 3, H, W)`` (opset 17, trained at 640), so frames keep
     their aspect ratio without padding to a square. Its channel splits are then rewritten where that
     leaves onnxruntime's outputs bit for bit the same on this machine (:mod:`.onnx_rewrite`), which
-    makes the detector ~9% cheaper. Returns at once if the file exists, unless ``force``. The file is
+    makes the detector ~9% cheaper; should the rewrite fail, a warning says so and the plain export is
+    kept. Returns at once if the file exists, unless ``force``. The file is
     written atomically, so concurrent builds cannot leave a partial model.
     """
     target = default_detector_path()
@@ -119,7 +121,12 @@ def build_detector(force: bool = False) -> Path:
     with tempfile.TemporaryDirectory(prefix=".build-", dir=target.parent) as workdir:
         exported = _export(weights, Path(workdir), _cache_root() / "ultralytics")
         rewritten = Path(workdir) / "rewritten.onnx"
-        kept, found = rewrite_exactly(exported, rewritten)
+        try:
+            kept, found = rewrite_exactly(exported, rewritten)
+        except Exception as error:  # the rewrite only saves time: the plain export is the same detector
+            warnings.warn(f"the detector's exact graph rewrite failed ({error}); {target.name} is the plain "
+                          "export, ~9% slower", stacklevel=2)
+            rewritten, kept, found = exported, 0, 0
         os.replace(rewritten, target)
     _log.info("built %s from %s in %.1f s (%d of %d channel splits rewritten)", target, weights,
               time.perf_counter() - start, kept, found)

@@ -110,3 +110,18 @@ def test_the_built_detector_has_its_exact_channel_splits_rewritten(built_detecto
     # (two convolutions of 256 channels do not), and the 2 splits inside attention are not of that kind
     assert len(find_channel_splits(model)) <= 2
     assert [node.op_type for node in model.graph.node].count("Split") <= 4
+
+
+def test_a_failed_rewrite_keeps_the_plain_export_with_a_warning(tmp_path, monkeypatch):
+    from seetrek_torch import detector_build
+
+    def broken(source, target):
+        raise RuntimeError("no rewrite today")
+
+    monkeypatch.setenv("SEETREK_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(detector_build, "rewrite_exactly", broken)
+    with pytest.warns(UserWarning, match="no rewrite today"):
+        path = detector_build.build_detector()
+    model = onnx.load(path)
+    assert len(find_channel_splits(model)) == 9  # the export as Ultralytics wrote it
+    assert not list(path.parent.glob(".build-*"))  # the work dir is gone
