@@ -30,7 +30,8 @@ PROBE_SIZES = ((480, 640), (256, 320), (640, 640), (640, 480), (384, 640))
 
 @dataclass(frozen=True)
 class ChannelSplit:
-    """An ungrouped ``Conv -> Sigmoid -> Mul`` (SiLU) whose output only a channel ``Split`` reads."""
+    """An ungrouped ``Conv -> Sigmoid -> Mul`` (SiLU) whose output only a channel ``Split`` reads (nodes
+    with unique names: unnamed graphs are left alone)."""
 
     conv: str  # node names
     sigmoid: str
@@ -49,6 +50,7 @@ def find_channel_splits(model) -> list[ChannelSplit]:
     readers = collections.Counter([name for node in graph.node for name in node.input]
                                   + [output.name for output in graph.output])
     weights = {tensor.name: tensor for tensor in graph.initializer}
+    names = collections.Counter(node.name for node in graph.node)  # the rewrite finds its nodes by name
     found = []
     for split in graph.node:
         attributes = {a.name: helper.get_attribute_value(a) for a in split.attribute}
@@ -62,6 +64,8 @@ def find_channel_splits(model) -> list[ChannelSplit]:
                 or sigmoid.input[0] != conv.output[0] or readers[conv.output[0]] != 2 or readers[sigmoid.output[0]] != 1
                 or len(conv.input) != 3 or not {conv.input[1], conv.input[2]} <= set(weights)
                 or any(a.name == "group" and a.i != 1 for a in conv.attribute)):
+            continue
+        if any(not node.name or names[node.name] != 1 for node in (conv, sigmoid, mul, split)):
             continue
         sizes = tuple(int(s) for s in numpy_helper.to_array(weights[split.input[1]]))
         if sum(sizes) != numpy_helper.to_array(weights[conv.input[1]]).shape[0]:

@@ -66,6 +66,12 @@ def test_finds_only_ungrouped_convolutions_whose_activation_only_a_split_reads()
     assert [(s.conv, s.split, s.sizes) for s in found] == [("a.conv", "a.split", (16, 16))]
 
 
+def test_unnamed_nodes_are_not_rewritten():
+    model = _model()
+    next(node for node in model.graph.node if node.name == "a.sigmoid").name = ""
+    assert find_channel_splits(model) == []
+
+
 def test_a_chain_that_is_also_a_graph_output_is_not_rewritten():
     model = _model()
     model.graph.output.append(helper.make_tensor_value_info("a.c", TensorProto.FLOAT, [1, 32, "h", "w"]))
