@@ -108,8 +108,8 @@ def build_detector(force: bool = False) -> Path:
     their aspect ratio without padding to a square. Its channel splits are then rewritten where that
     leaves onnxruntime's outputs bit for bit the same on this machine (:mod:`.onnx_rewrite`), which
     makes the detector ~9% cheaper; should the rewrite fail, a warning says so and the plain export is
-    kept. Returns at once if the file exists, unless ``force``. The file is
-    written atomically, so concurrent builds cannot leave a partial model.
+    kept. Returns at once if the file exists, unless ``force``. The file is written atomically, so
+    concurrent builds cannot leave a partial model.
     """
     target = default_detector_path()
     if target.is_file() and not force:

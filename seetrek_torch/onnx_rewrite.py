@@ -68,7 +68,7 @@ def find_channel_splits(model) -> list[ChannelSplit]:
         if any(not node.name or names[node.name] != 1 for node in (conv, sigmoid, mul, split)):
             continue
         sizes = tuple(int(s) for s in numpy_helper.to_array(weights[split.input[1]]))
-        if sum(sizes) != numpy_helper.to_array(weights[conv.input[1]]).shape[0]:
+        if sum(sizes) != weights[conv.input[1]].dims[0]:
             continue
         found.append(ChannelSplit(conv.name, sigmoid.name, mul.name, split.name, sizes))
     return found
@@ -158,11 +158,16 @@ def rewrite_exactly(source: Union[str, os.PathLike], target: Union[str, os.PathL
     threads = (1, 0)  # the analysis' single-threaded calls, and onnxruntime's default
     expected = _outputs(model, inputs, threads)
 
-    def exact(splits: list[ChannelSplit]) -> bool:
-        return _same(expected, _outputs(split_convolutions(model, splits), inputs, threads))
+    def exact(splits: list[ChannelSplit]):
+        """The model with ``splits`` rewritten, or None if that changes an output."""
+        rewritten = split_convolutions(model, splits)
+        return rewritten if _same(expected, _outputs(rewritten, inputs, threads)) else None
 
-    kept = found if exact(found) else [split for split in found if exact([split])]
-    if kept is not found and kept and not exact(kept):
-        kept = []
-    Path(target).write_bytes(split_convolutions(model, kept).SerializeToString())
+    kept, rewritten = found, exact(found) if found else model
+    if rewritten is None:
+        kept = [split for split in found if exact([split]) is not None]
+        rewritten = exact(kept) if kept else None
+        if rewritten is None:
+            kept, rewritten = [], model
+    Path(target).write_bytes(rewritten.SerializeToString())
     return len(kept), len(found)
