@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from seetrek_torch.analysis import grey_frames
+from seetrek_torch.grey import grey_frames
 from seetrek_torch.colors import trajectory_colors
 from seetrek_torch.drawing import draw_markers
 from seetrek_torch.features import BinaryFeatures

@@ -18,7 +18,7 @@ with ``evo`` (``metrics.py``). Methods:
   and inverted; per sequence the reading that wins most of ATE/spread, RPE rotation and direction medians
   is reported (the other is in the JSON).
 
-ms/frame is per sampled frame, odometry only; decoding is timed separately. Numbers on a shared machine are
+ms/frame is per sampled frame, odometry only; decoding (with the grey frames) is timed separately. Numbers on a shared machine are
 indicative.
 """
 
@@ -40,6 +40,7 @@ import torch
 
 from seetrek_torch import PROFILES, SeeTrekConfig
 from seetrek_torch.analysis import CameraTracker
+from seetrek_torch.grey import odometry_size
 from seetrek_torch.synthetic import read_tum_trajectory
 from seetrek_torch.video import open_video
 
@@ -57,20 +58,27 @@ class TimedScan:
     def __init__(self, video: Path, config: SeeTrekConfig) -> None:
         self.video, self.config, self.decode_s = video, config, 0.0
 
-    def chunks(self) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    def chunks(self) -> Iterator[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """(indices, RGB, grey at the odometry size), as the analysis reads them."""
         with open_video(self.video, reader=self.config.reader) as source:
-            scan = source.iter_sampled(self.config.interval, self.config.chunk_size)
-            while True:
-                start = time.perf_counter()
-                chunk = next(scan, None)
-                self.decode_s += time.perf_counter() - start
-                if chunk is None:
-                    return
-                yield chunk
+            grey_size = odometry_size(source.info.height, source.info.width, self.config.odometry_width)
+            yield from self._timed(source.iter_sampled_with_grey(self.config.interval, grey_size, self.config.chunk_size))
 
     def frames(self) -> Iterator[tuple[int, torch.Tensor]]:
-        for indices, frames in self.chunks():
-            yield from zip(indices.tolist(), frames, strict=True)
+        """(index, RGB) of each sampled frame."""
+        with open_video(self.video, reader=self.config.reader) as source:
+            for indices, frames in self._timed(source.iter_sampled(self.config.interval, self.config.chunk_size)):
+                yield from zip(indices.tolist(), frames, strict=True)
+
+    def _timed(self, scan: Iterator) -> Iterator:
+        """The chunks of ``scan``, the time spent producing them added to ``decode_s``."""
+        while True:
+            start = time.perf_counter()
+            chunk = next(scan, None)
+            self.decode_s += time.perf_counter() - start
+            if chunk is None:
+                return
+            yield chunk
 
 
 def run_ours(video: Path, config: SeeTrekConfig) -> dict[str, Any]:
@@ -78,11 +86,11 @@ def run_ours(video: Path, config: SeeTrekConfig) -> dict[str, Any]:
     scan = TimedScan(video, config)
     indices, tracker, compute_s = [], None, 0.0
     with torch.inference_mode():
-        for chunk_indices, frames in scan.chunks():
+        for chunk_indices, frames, grey in scan.chunks():
             start = time.perf_counter()
             if tracker is None:
                 tracker = CameraTracker(config, *frames.shape[-2:])
-            tracker.update(frames)
+            tracker.update(grey)
             compute_s += time.perf_counter() - start
             indices.extend(chunk_indices.tolist())
     rotations, centers, status = tracker.poses()

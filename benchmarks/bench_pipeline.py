@@ -23,7 +23,7 @@ methods. Wall times are medians over ``--runs``; imports are outside the timed r
   plots and the prompt.
 - ``ours fast``: ``SeeTrek(**fast_overrides)``, by default the library's ``PROFILES["fast"]``.
 - floor, each measured alone: ``decode`` (PyAV threaded decoding of every frame, only every N-th converted to an
-  RGB array), ``scan`` (our ``open_video(...).iter_sampled(N)``, what the analysis reads) and ``detector`` (our
+  RGB array), ``scan`` (our ``open_video(...).iter_sampled_with_grey(N, ...)``, what the analysis reads) and ``detector`` (our
   ``Detector.class_sets`` on chunks of sampled frames decoded ahead, outside the timer) at each detector setting.
   The floor of a configuration is ``decode`` + its ``detector``.
 
@@ -261,15 +261,17 @@ def job_decode(spec: dict[str, Any]) -> dict[str, Any]:
 
 
 def job_scan(spec: dict[str, Any]) -> dict[str, Any]:
-    """Our streaming scan, as the analysis reads the video."""
+    """Our streaming scan, as the analysis reads the video: RGB, and grey at the odometry size."""
     from seetrek_torch import SeeTrekConfig
+    from seetrek_torch.grey import odometry_size
     from seetrek_torch.video import open_video
 
     config = SeeTrekConfig().replace(**spec["overrides"])
     clock = Clock()
     sampled = 0
     with open_video(spec["video"], reader=config.reader, decoder_threads=config.decoder_threads) as source:
-        for indices, _ in source.iter_sampled(config.interval, config.chunk_size):
+        grey_size = odometry_size(source.info.height, source.info.width, config.odometry_width)
+        for indices, _, _ in source.iter_sampled_with_grey(config.interval, grey_size, config.chunk_size):
             sampled += len(indices)
         frames = source.info.num_frames
     return clock.result(frames=frames, sampled=sampled)

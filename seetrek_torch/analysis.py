@@ -9,47 +9,20 @@ from contextlib import nullcontext
 from typing import Optional
 
 import torch
-import torch.nn.functional as F
 
 from .allocator import limit_malloc_arenas, release_free_memory
 from .config import SeeTrekConfig
 from .errors import VideoReadError
 from .features import BinaryFeatures
+from .grey import odometry_size
 from .intrinsics import parse_intrinsics, scale_intrinsics
 from .odometry import Odometry
 from .pipeline import available_cores, prefetch, torch_threads
 from .results import VideoAnalysis
 
-__all__ = ["odometry_size", "grey_frames", "CameraTracker", "track_camera", "analyze_source"]
+__all__ = ["CameraTracker", "track_camera", "analyze_source"]
 
 _TRIM_EVERY = 8  # chunks between heap trims: bounds the free holes at ~40 MB, costs < 1% of the time
-
-
-def odometry_size(height: int, width: int, max_width: int) -> tuple[int, int]:
-    """(h, w) of the odometry frames: the source, downscaled once when wider than ``max_width``."""
-    if width <= max_width:
-        return height, width
-    return max(1, round(height * max_width / width)), max_width
-
-
-def grey_frames(frames: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """uint8 RGB (B, 3, H, W) -> float grey (B, 1, h, w) in [0, 1] (BT.601 luma, antialiased resize).
-
-    Frame by frame: a frame's float planes stay in cache (a fifth faster at 640x480 than a chunk at
-    once) and a large source is never held in float whole. The luma is summed in float before
-    resizing: resizing the uint8 frames first is faster but its rounding to whole grey levels costs
-    keypoint precision (rotation misfits up to 3x larger on a pan).
-    """
-    return torch.cat([_grey_frame(frame, size) for frame in frames.split(1)])
-
-
-def _grey_frame(frame: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    red, green, blue = frame.unbind(1)
-    grey = red.float().mul_(0.299 / 255.0)
-    grey = grey.add_(green.float(), alpha=0.587 / 255.0).add_(blue.float(), alpha=0.114 / 255.0).unsqueeze(1)
-    if tuple(grey.shape[-2:]) != tuple(size):
-        grey = F.interpolate(grey, size=size, mode="bilinear", antialias=True, align_corners=False)
-    return grey
 
 
 class CameraTracker:
@@ -71,9 +44,9 @@ class CameraTracker:
         self.centers: list[torch.Tensor] = []
         self.status: list[int] = []
 
-    def describe(self, frames: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Keypoints of a chunk, uint8 RGB (B, 3, H, W): the stateless half, safe in another thread."""
-        return self.features(grey_frames(frames, self.size))
+    def describe(self, grey: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Keypoints of a chunk of grey frames (B, 1, h, w) at ``size``: the stateless half, safe in another thread."""
+        return self.features(grey)
 
     def track(self, found: dict[str, torch.Tensor]) -> None:
         """Chain the poses of a chunk described by :meth:`describe`, in frame order."""
@@ -84,9 +57,9 @@ class CameraTracker:
             self.centers.append(center)
             self.status.append(int(step))
 
-    def update(self, frames: torch.Tensor) -> None:
-        """Track a chunk of consecutive sampled frames, uint8 RGB (B, 3, H, W)."""
-        self.track(self.describe(frames))
+    def update(self, grey: torch.Tensor) -> None:
+        """Track a chunk of consecutive sampled grey frames (B, 1, h, w) at ``size``."""
+        self.track(self.describe(grey))
 
     def poses(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """rotations (M, 3, 3) float32 camera-to-world, centres (M, 3) float32, status (M,) int8."""
@@ -97,12 +70,12 @@ class CameraTracker:
         )
 
 
-def _sampled_chunks(source, config: SeeTrekConfig, progress):
-    """Every ``config.interval``-th frame in chunks, advancing ``progress`` by source frames."""
-    for chunk_indices, frames in source.iter_sampled(config.interval, config.chunk_size):
+def _sampled_chunks(source, config: SeeTrekConfig, grey_size: tuple[int, int], progress):
+    """(indices, RGB, grey) of every ``config.interval``-th frame in chunks, advancing ``progress`` by source frames."""
+    for chunk_indices, frames, grey in source.iter_sampled_with_grey(config.interval, grey_size, config.chunk_size):
         if progress is not None:
             progress.update(int(frames.shape[0]) * config.interval)
-        yield chunk_indices, frames
+        yield chunk_indices, frames, grey
 
 
 def _described(chunks, tracker: CameraTracker, timer: dict):
@@ -111,10 +84,10 @@ def _described(chunks, tracker: CameraTracker, timer: dict):
     Inference mode is entered per chunk, never across a ``yield``: a generator left suspended there (the
     consumer raised) would restore the mode whenever it is collected, in the consumer's thread.
     """
-    for chunk_indices, frames in chunks:
+    for chunk_indices, frames, grey in chunks:
         began = time.perf_counter()
         with torch.inference_mode():
-            found = tracker.describe(frames)
+            found = tracker.describe(grey)
         timer["features"] += time.perf_counter() - began
         yield chunk_indices, frames, found
 
@@ -128,8 +101,8 @@ def track_camera(source, config: SeeTrekConfig) -> tuple[torch.Tensor, CameraTra
     tracker = CameraTracker(config, source.info.height, source.info.width)
     indices = []
     with torch.inference_mode(), torch_threads(config.odometry_threads):
-        for chunk_indices, frames in _sampled_chunks(source, config, None):
-            tracker.update(frames)
+        for chunk_indices, _, grey in _sampled_chunks(source, config, tracker.size, None):
+            tracker.update(grey)
             indices.append(chunk_indices)
     if not indices:
         raise _no_frames(source)
@@ -184,7 +157,7 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
         torch_threads(config.odometry_threads),
         (progress if progress is not None else nullcontext()),
         ThreadPoolExecutor(workers, thread_name_prefix="seetrek-detect") as detect,
-        prefetch(_sampled_chunks(source, config, progress), depth=2) as decoded,
+        prefetch(_sampled_chunks(source, config, tracker.size, progress), depth=2) as decoded,
         _feature_stage(_described(decoded, tracker, timer), config.feature_thread) as chunks,
     ):
         while True:

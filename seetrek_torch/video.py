@@ -7,7 +7,8 @@ of a 2-minute 640x480 walk in ~0.8 s against ~1.3 s with decord (~1.2 s with one
 pixel the same frames. Where a seek lands past the keyframe asked for (MPEG-TS seeks by byte position),
 reads decode from the start instead. Where every frame has a pts of its own, PyAV scans let FFmpeg skip
 the frames that are neither sampled nor referenced by others (2-minute walk at N = 4: 2,511 of 3,600
-frames decoded, 5.6 against 6.7 CPU-s).
+frames decoded, 5.6 against 6.7 CPU-s). Scans for odometry (:meth:`VideoSource.iter_sampled_with_grey`) take
+each frame's grey from FFmpeg's luma plane, scaled in C, instead of from its RGB in torch.
 ``reader="decord"`` (the reader of MLLM tooling) trusts the container's frame count and loops forever in
 native code on a frame past the real end (dmlc/decord#373) until a scan has measured the count.
 
@@ -21,6 +22,7 @@ from __future__ import annotations
 import itertools
 import os
 import queue
+import sys
 import threading
 import time
 import warnings
@@ -30,11 +32,13 @@ from dataclasses import dataclass, replace
 from typing import Callable, Iterator, Sequence, TypeVar
 
 import av
+from av.video.reformatter import VideoReformatter
 import numpy as np
 import torch
 from torch import Tensor
 
 from .errors import InputError, VideoReadError
+from .grey import grey_frames
 
 __all__ = ["VideoInfo", "VideoSource", "open_video", "READERS", "decode_timeout", "stalled_decoders",
            "DECODE_TIMEOUT_ENV"]
@@ -43,6 +47,7 @@ READERS = ("auto", "decord", "pyav")
 DECODE_TIMEOUT_ENV = "SEETREK_DECODE_TIMEOUT"
 _DEFAULT_DECODE_TIMEOUT = 60.0
 _T = TypeVar("_T")
+_GREY16 = "gray16le" if sys.byteorder == "little" else "gray16be"  # read back as native uint16
 
 
 @dataclass(frozen=True)
@@ -95,20 +100,47 @@ class VideoSource:
         Yields:
             ``(indices, frames)``: long ``(B,)`` source frame indices and uint8 ``(B, 3, H, W)`` RGB.
         """
+        for indices, frames, _ in self._chunks(interval, chunk_size, None):
+            yield indices, frames
+
+    def iter_sampled_with_grey(self, interval: int, grey_size: tuple[int, int],
+                               chunk_size: int = 8) -> Iterator[tuple[Tensor, Tensor, Tensor]]:
+        """:meth:`iter_sampled`, each frame also as grey at ``grey_size``, for odometry.
+
+        PyAV files take the grey from FFmpeg, which scales the luma plane in C (~0.5 against ~1.8 ms per
+        640x480 frame in torch, ~1 against ~25 ms per 1920x1440 one); the first frame of each format,
+        size and colour tags is checked against :func:`~seetrek_torch.grey.grey_frames` of its RGB
+        (within 0.01 on average and 0.02 in every row and column), and frames that fail, of another
+        size, or from other readers get that instead.
+
+        Args:
+            interval, chunk_size: as for :meth:`iter_sampled`.
+            grey_size: ``(h, w)`` of the grey frames.
+
+        Yields:
+            ``(indices, frames, grey)``: as :meth:`iter_sampled`, and float ``(B, 1, h, w)`` grey in [0, 1].
+        """
+        if not (isinstance(grey_size, tuple) and len(grey_size) == 2
+                and all(isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in grey_size)):
+            raise InputError(f"{self._info.name}: grey_size must be a (height, width) tuple of ints >= 1, "
+                             f"got {grey_size!r}")
+        yield from self._chunks(interval, chunk_size, grey_size)
+
+    def _chunks(self, interval: int, chunk_size: int,
+                grey_size: tuple[int, int] | None) -> Iterator[tuple[Tensor, Tensor, Tensor | None]]:
         for value, label in ((interval, "interval"), (chunk_size, "chunk_size")):
             if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
                 raise InputError(f"{self._info.name}: {label} must be an int >= 1, got {value!r}")
         self._check_usable()
-        indices, frames = [], []
-        with closing(self._watched(lambda: self._scan(interval))) as scanned:
-            for index, frame in scanned:
-                indices.append(index)
-                frames.append(frame)
-                if len(frames) == chunk_size:
-                    yield torch.tensor(indices), torch.stack(frames)
-                    indices, frames = [], []
-        if frames:
-            yield torch.tensor(indices), torch.stack(frames)
+        chunk: list[tuple[int, Tensor, Tensor | None]] = []
+        with closing(self._watched(lambda: self._scan(interval, grey_size))) as scanned:
+            for picture in scanned:
+                chunk.append(picture)
+                if len(chunk) == chunk_size:
+                    yield _stacked(chunk, grey_size)
+                    chunk = []
+        if chunk:
+            yield _stacked(chunk, grey_size)
 
     def read(self, indices: Sequence[int] | Tensor) -> Tensor:
         """Frames by source index, at source resolution, in the order asked (repeats allowed).
@@ -176,8 +208,11 @@ class VideoSource:
         if self._abandoned:
             raise VideoReadError(f"{self._info.name}: its decoder stalled earlier and was abandoned")
 
-    def _scan(self, interval: int) -> Iterator[tuple[int, Tensor]]:
-        """``(index, uint8 (3, H, W))`` of every ``interval``-th frame; updates the count at the end."""
+    def _scan(self, interval: int, grey_size: tuple[int, int] | None) -> Iterator[tuple[int, Tensor, Tensor | None]]:
+        """``(index, uint8 (3, H, W), grey)`` of every ``interval``-th frame; updates the count at the end.
+
+        ``grey``: float ``(1, h, w)`` at ``grey_size`` where the decoder makes it, else None.
+        """
         raise NotImplementedError
 
     def _read(self, indices: list[int], concurrent: bool = False) -> dict[int, Tensor]:
@@ -252,9 +287,9 @@ class _TensorVideo(VideoSource):
         super().__init__(VideoInfo(float(fps), frames.shape[0], frames.shape[2], frames.shape[3], "tensor"))
         self._frames = frames
 
-    def _scan(self, interval: int) -> Iterator[tuple[int, Tensor]]:
+    def _scan(self, interval: int, grey_size: tuple[int, int] | None) -> Iterator[tuple[int, Tensor, None]]:
         for index in range(0, self._frames.shape[0], interval):
-            yield index, self._frames[index]
+            yield index, self._frames[index], None
 
     def _read(self, indices: list[int], concurrent: bool = False) -> dict[int, Tensor]:
         return {index: self._frames[index] for index in indices}
@@ -282,6 +317,7 @@ class _PyAVVideo(VideoSource):
             count = stream.frames or _count_from_duration(container, stream, float(rate))
         # frames of the stream's own format, size and colour tags convert straight to planes when that is exact
         self._planar_kind = _colour_kind(first) if _planar_conversion_is_exact(first) else None
+        self._grey_faithful: dict[tuple, bool] = {}  # by format, colour tags and grey size, see _grey
         name = os.path.basename(path)
         super().__init__(VideoInfo(float(rate), count or self._demux_count(), first.height, first.width, name))
 
@@ -328,37 +364,66 @@ class _PyAVVideo(VideoSource):
             context.skip_frame = "NONREF" if skippable(packet) else "DEFAULT"
             yield from packet.decode()
 
-    def _rgb(self, frame: av.VideoFrame) -> Tensor:
+    def _rgb(self, frame: av.VideoFrame, reformatter: VideoReformatter) -> Tensor:
         """uint8 ``(3, H, W)``; a frame of another size (a mid-stream resolution change) is rescaled."""
         height, width = self._info.height, self._info.width
         if (frame.height, frame.width) == (height, width) and _colour_kind(frame) == self._planar_kind:
-            return _planar_rgb(frame)
-        return _packed_rgb(frame, height, width)
+            return _planar_rgb(frame, reformatter)
+        return _packed_rgb(frame, height, width, reformatter)
+
+    def _grey(self, frame: av.VideoFrame, rgb: Tensor, size: tuple[int, int] | None,
+              reformatter: VideoReformatter) -> Tensor | None:
+        """FFmpeg's grey of ``frame`` at ``size``, float ``(1, h, w)``; None for a frame of another size, or
+        when the first frame of its format and colour tags had a grey unfaithful to its RGB ``rgb``."""
+        if size is None or (frame.height, frame.width) != (self._info.height, self._info.width):
+            return None
+        kind = (*_colour_kind(frame), size)
+        faithful = self._grey_faithful.get(kind)
+        if faithful is None:
+            grey = _decoder_grey(frame, size, reformatter)
+            faithful = self._grey_faithful[kind] = _grey_is_faithful(grey, rgb)
+            return grey if faithful else None
+        return _decoder_grey(frame, size, reformatter) if faithful else None
+
+    def _pictures(self, grey_size: tuple[int, int] | None) -> Callable[[av.VideoFrame], tuple[Tensor, Tensor | None]]:
+        """A scan's conversion of each frame to RGB and grey, each through an FFmpeg context of its own
+        kept from frame to frame: PyAV's ``frame.reformat`` makes a context per frame, and a frame's two
+        conversions then rebuild it each time (a 640x480 frame's scaled grey after its RGB: 0.8 against
+        0.13 ms)."""
+        to_rgb, to_grey = VideoReformatter(), VideoReformatter()
+
+        def convert(frame: av.VideoFrame) -> tuple[Tensor, Tensor | None]:
+            rgb = self._rgb(frame, to_rgb)
+            return rgb, self._grey(frame, rgb, grey_size, to_grey)
+
+        return convert
 
     def _demux_count(self) -> int:
         """Frame count from the packets, for containers that state neither count nor duration."""
         with self._open() as container:
             return sum(1 for packet in _demux(container) if packet.size)
 
-    def _scan(self, interval: int) -> Iterator[tuple[int, Tensor]]:
+    def _scan(self, interval: int, grey_size: tuple[int, int] | None) -> Iterator[tuple[int, Tensor, Tensor | None]]:
         after = -1  # frames up to this index were yielded already
         if interval > 1 and self._timestamps_identify_frames():
-            after = yield from self._scan_skipping(interval)
+            after = yield from self._scan_skipping(interval, grey_size)
             if after is None:
                 return
             warnings.warn(f"{self._path}: a decoded frame's timestamp is not among its packets'; the scan "
                           f"goes on decoding every frame", stacklevel=3)
         timestamps, keyframes = [], []
+        convert = self._pictures(grey_size)
         with self._open() as container:
             for index, frame in enumerate(self._decode(container)):
                 timestamps.append(frame.pts)
                 keyframes.append(bool(frame.key_frame))
                 if index % interval == 0 and index > after:
-                    yield index, self._rgb(frame)
+                    yield index, *convert(frame)
         self._timestamps, self._keyframes = timestamps, keyframes
         self._set_count(len(timestamps))
 
-    def _scan_skipping(self, interval: int) -> Iterator[tuple[int, Tensor]]:
+    def _scan_skipping(self, interval: int,
+                       grey_size: tuple[int, int] | None) -> Iterator[tuple[int, Tensor, Tensor | None]]:
         """The scan for frames known by their packets' pts: the decoder skips the frames that neither are
         sampled nor serve as references (a third of an x264 stream with B-frames; 2-minute 640x480 walk at
         N = 4: 3.8 against 4.7 CPU-s). Each frame's index is the rank of its pts.
@@ -367,6 +432,7 @@ class _PyAVVideo(VideoSource):
         once a decoded frame carries a pts no packet has (the caller then scans every frame).
         """
         position = {pts: index for index, pts in enumerate(self._timestamps)}
+        convert = self._pictures(grey_size)
         last, yielded = -1, -1  # the highest index decoded or skipped on purpose, and yielded
 
         def skippable(packet: av.Packet) -> bool:
@@ -384,7 +450,7 @@ class _PyAVVideo(VideoSource):
                     return yielded
                 last = max(last, index)
                 if index % interval == 0:
-                    yield index, self._rgb(frame)
+                    yield index, *convert(frame)
                     yielded = index
         self._set_count(last + 1)
         return None
@@ -435,6 +501,7 @@ class _PyAVVideo(VideoSource):
         position = {pts: index for index, pts in enumerate(timestamps)}
         keyframe_before = self._keyframe_before()
         found: dict[int, Tensor] = {}
+        reformatter = VideoReformatter()
         with self._open(one_thread=concurrent) as container:
             stream = container.streams.video[0]
             decoded, current = None, -1  # frame iterator and index of the frame it produced last
@@ -458,16 +525,16 @@ class _PyAVVideo(VideoSource):
                     if current >= target:
                         break
                 if current == target:
-                    found[target] = self._rgb(frame)
+                    found[target] = self._rgb(frame, reformatter)
         return found
 
     def _read_sequentially(self, indices: list[int], concurrent: bool = False) -> dict[int, Tensor]:
         """Decode from the start up to the last index: for streams whose frames carry no usable pts."""
-        wanted, found = set(indices), {}
+        wanted, found, reformatter = set(indices), {}, VideoReformatter()
         with self._open(one_thread=concurrent) as container:
             for index, frame in enumerate(self._decode(container)):
                 if index in wanted:
-                    found[index] = self._rgb(frame)
+                    found[index] = self._rgb(frame, reformatter)
                 if index >= indices[-1]:
                     break
         return found
@@ -511,7 +578,7 @@ class _DecordVideo(VideoSource):
                 raise VideoReadError(f"{self._path}: cannot be read by decord ({_first_line(error)})") from error
         return self._reader
 
-    def _scan(self, interval: int) -> Iterator[tuple[int, Tensor]]:
+    def _scan(self, interval: int, grey_size: tuple[int, int] | None) -> Iterator[tuple[int, Tensor, None]]:
         reader = self._open()
         reader.seek(0)
         count = 0
@@ -527,7 +594,7 @@ class _DecordVideo(VideoSource):
             _beat()
             count = index + 1
             if index % interval == 0:
-                yield index, torch.from_numpy(frame.asnumpy()).permute(2, 0, 1)
+                yield index, torch.from_numpy(frame.asnumpy()).permute(2, 0, 1), None
         self._set_count(count)
 
     def _read(self, indices: list[int], concurrent: bool = False) -> dict[int, Tensor]:
@@ -545,19 +612,52 @@ class _DecordVideo(VideoSource):
         self._reader = None
 
 
-def _packed_rgb(frame: av.VideoFrame, height: int, width: int) -> Tensor:
+def _packed_rgb(frame: av.VideoFrame, height: int, width: int, reformatter: VideoReformatter) -> Tensor:
     """uint8 ``(3, height, width)`` through FFmpeg's packed RGB: a channels-last view, transposed when stacked."""
-    return torch.from_numpy(frame.to_ndarray(format="rgb24", width=width, height=height)).permute(2, 0, 1)
+    packed = reformatter.reformat(frame, format="rgb24", width=width, height=height)
+    return torch.from_numpy(packed.to_ndarray()).permute(2, 0, 1)
 
 
-def _planar_rgb(frame: av.VideoFrame) -> Tensor:
+def _planar_rgb(frame: av.VideoFrame, reformatter: VideoReformatter) -> Tensor:
     """uint8 ``(3, H, W)`` through FFmpeg's planar RGB (``gbrp``), whose planes are copied as they are."""
-    planar = frame.reformat(format="gbrp")
+    planar = reformatter.reformat(frame, format="gbrp")
     rgb = torch.empty(3, frame.height, frame.width, dtype=torch.uint8)
     for channel, plane in zip((1, 2, 0), planar.planes):  # gbrp stores green, blue, red
         rows = torch.frombuffer(plane, dtype=torch.uint8).view(plane.height, plane.line_size)
         rgb[channel].copy_(rows[:, : frame.width])
     return rgb
+
+
+def _decoder_grey(frame: av.VideoFrame, size: tuple[int, int], reformatter: VideoReformatter) -> Tensor:
+    """float ``(1, h, w)`` in [0, 1]: FFmpeg's 16-bit grey of ``frame``, scaled bilinearly to ``size``.
+
+    Its luma plane, expanded to full range; 16 bits keep the fractions of the resampled grey levels,
+    which rounding to 8 bits would cost the keypoints' precision.
+    """
+    height, width = size
+    plane = reformatter.reformat(frame, format=_GREY16, width=width, height=height, interpolation="BILINEAR").planes[0]
+    rows = torch.frombuffer(plane, dtype=torch.uint16).view(plane.height, plane.line_size // 2)
+    return rows[:, :width].float().mul_(1.0 / 65535.0).unsqueeze(0)
+
+
+def _grey_is_faithful(grey: Tensor, rgb: Tensor) -> bool:
+    """Whether the decoder's ``grey`` (1, h, w) is :func:`~seetrek_torch.grey.grey_frames` of ``rgb``
+    (3, H, W) up to rounding: within 0.01 on average and 0.02 in every row and column (a lost column
+    or a misread range shows). Here they differ by 0.005 on average, FFmpeg's luma being ~1 grey level
+    brighter than the luma of its RGB, which no feature sees."""
+    difference = (grey - grey_frames(rgb[None], tuple(grey.shape[-2:]))[0]).abs_()[0]
+    return bool(difference.mean() <= 0.01 and difference.mean(0).max() <= 0.02 and difference.mean(1).max() <= 0.02)
+
+
+def _stacked(chunk: list[tuple[int, Tensor, Tensor | None]],
+             grey_size: tuple[int, int] | None) -> tuple[Tensor, Tensor, Tensor | None]:
+    """(indices, frames, grey) of a chunk of scanned pictures; grey the decoder did not make is made here."""
+    indices, frames, greys = zip(*chunk)
+    rgb = torch.stack(frames)
+    if grey_size is None:
+        return torch.tensor(indices), rgb, None
+    grey = [g if g is not None else grey_frames(f[None], grey_size)[0] for f, g in zip(frames, greys)]
+    return torch.tensor(indices), rgb, torch.stack(grey)
 
 
 def _colour_kind(frame: av.VideoFrame) -> tuple:
@@ -583,8 +683,8 @@ def _planar_conversion_is_exact(frame: av.VideoFrame) -> bool:
         noise = np.random.default_rng(0)
         for plane in probe.planes:
             plane.update(noise.integers(0, 256, plane.buffer_size, dtype=np.uint8).tobytes())
-        packed = _packed_rgb(probe, frame.height, frame.width)
-        return torch.equal(packed, _planar_rgb(probe))
+        packed = _packed_rgb(probe, frame.height, frame.width, VideoReformatter())
+        return torch.equal(packed, _planar_rgb(probe, VideoReformatter()))
     except (av.FFmpegError, ValueError, TypeError):  # formats FFmpeg cannot allocate or convert to planes
         return False
 

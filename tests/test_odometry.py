@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from seetrek_torch.analysis import grey_frames
+from seetrek_torch.grey import grey_frames
 from seetrek_torch.features import BinaryFeatures, _interior_response, detect_corners, harris_response
 from seetrek_torch.odometry import Odometry, StepStatus, match_features
 

@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 import torch
 
+from seetrek_torch import video
 from seetrek_torch.errors import InputError, VideoReadError
+from seetrek_torch.grey import grey_frames
 from seetrek_torch.synthetic import render_room, smooth_path, write_video
 from seetrek_torch.video import VideoSource, open_video
 
@@ -295,3 +297,69 @@ def test_reads_fall_back_to_decoding_from_the_start_where_seeks_pass_their_keyfr
         assert torch.equal(source.read(wanted), expected[wanted])
         assert not source._seeks_land
         assert torch.equal(source.read([7]), expected[[7]])
+
+
+def grey_scan(source: VideoSource, interval: int, size: tuple[int, int], chunk_size: int = 3):
+    chunks = list(source.iter_sampled_with_grey(interval, size, chunk_size))
+    assert all(len(indices) == len(rgb) == len(grey) <= chunk_size for indices, rgb, grey in chunks)
+    return tuple(torch.cat(part) for part in zip(*chunks))
+
+
+@pytest.mark.parametrize("reader", READERS)
+def test_grey_stream_is_the_luma_of_the_same_frames(clip, reader):
+    size = (90, 120)
+    with open_video(clip, reader=reader) as source:
+        indices, rgb, grey = grey_scan(source, 4, size)
+        expected_indices, expected_rgb = scan(source, 4)
+    assert torch.equal(indices, expected_indices) and torch.equal(rgb, expected_rgb)
+    assert grey.dtype == torch.float32 and grey.shape == (len(indices), 1, *size)
+    assert 0 <= grey.min() and grey.max() <= 1
+    luma = grey_frames(rgb, size)
+    if reader == "decord":  # frames of other readers are made grey in torch
+        assert torch.equal(grey, luma)
+    else:  # FFmpeg's, whose luma is ~1 grey level brighter than the luma of its RGB
+        difference = grey - luma
+        assert difference.abs().mean() < 0.01 and 0 < difference.mean() < 0.01
+        assert not torch.equal(grey, luma)
+
+
+def test_grey_stream_of_a_tensor_is_its_luma(frames):
+    with open_video(frames[:9]) as source:
+        indices, rgb, grey = grey_scan(source, 2, (60, 80))
+    assert torch.equal(indices, torch.arange(0, 9, 2)) and torch.equal(rgb, frames[:9:2])
+    assert torch.equal(grey, grey_frames(frames[:9:2], (60, 80)))
+
+
+def test_grey_falls_back_to_torch_where_ffmpeg_loses_columns(clip, monkeypatch):
+    # a defect like FFmpeg's planar RGB at some widths: the grey's last columns come out black
+    def losing_columns(*args):
+        grey = decoder_grey(*args)
+        grey[..., -4:] = 0
+        return grey
+
+    decoder_grey = video._decoder_grey
+    monkeypatch.setattr(video, "_decoder_grey", losing_columns)
+    with open_video(clip, reader="pyav") as source:
+        _, rgb, grey = grey_scan(source, 4, (HEIGHT, WIDTH))
+        assert source._grey_faithful == {("yuv420p", 2, 0, (HEIGHT, WIDTH)): False}
+    assert torch.equal(grey, grey_frames(rgb, (HEIGHT, WIDTH)))
+
+
+@pytest.mark.parametrize("size", [(0, 10), (10,), [10, 10], (10.0, 10), None])
+def test_grey_stream_rejects_bad_sizes(clip, size):
+    with open_video(clip) as source, pytest.raises(InputError, match="grey_size"):
+        next(source.iter_sampled_with_grey(4, size))
+
+
+def test_frames_of_another_size_are_rescaled_and_made_grey_in_torch(frames, tmp_path):
+    # MPEG-TS segments of two sizes, one after the other: the stream changes resolution at frame 20
+    small = torch.nn.functional.interpolate(frames[20:].float(), size=(HEIGHT // 2, WIDTH // 2)).round().byte()
+    write_video(frames[:20], tmp_path / "large.ts")
+    write_video(small, tmp_path / "small.ts")
+    path = tmp_path / "both.ts"
+    path.write_bytes((tmp_path / "large.ts").read_bytes() + (tmp_path / "small.ts").read_bytes())
+    with open_video(path) as source:
+        indices, rgb, grey = grey_scan(source, 4, (90, 120))
+    assert torch.equal(indices, torch.arange(0, NUM_FRAMES, 4)) and rgb.shape[-2:] == (HEIGHT, WIDTH)
+    same = [torch.equal(ours, theirs) for ours, theirs in zip(grey, grey_frames(rgb, (90, 120)))]
+    assert same == [index >= 20 for index in indices.tolist()]
