@@ -3,7 +3,7 @@
 Run from the repository root with the venv's python (needs the ``bench`` extra: evo, OpenCV)::
 
     python benchmarks/bench_odometry.py [--frames N] [--sequences a,b] [--methods m,n] [--smoke] [--no-reference]
-                                        [--json PATH]
+                                        [--jitter N] [--json PATH]
 
 Each sequence (``sequences.py``: two real hand-held TUM RGB-D motions, a smooth walk, a pan, a static
 camera, a fast walk) is rendered once to H.264 and cached outside the repository. Every method reads the
@@ -12,14 +12,17 @@ with ``evo`` (``metrics.py``). Methods:
 
 - ``ours``: ``seetrek_torch`` odometry as the pipeline runs it (``analysis.CameraTracker``, the library's
   defaults) with the true intrinsics; then with ``scale="unit"`` (every step of unit length, as the paper),
-  and with the focal length 30% too long and 30% too short;
+  and with the focal length 30% too long and 30% too short; with ``--jitter N`` also N times as ``ours
+  jitter k``, its grey frames with seeded noise a quarter of a grey level wide, and the spread of the
+  ATE over those runs is printed: the poses of a monocular odometry can move far for inputs that differ
+  by less than rounding;
 - ``reference``: the authors' pipeline (``reference_vo.py``) with the true intrinsics and with the KITTI
   intrinsics their tooling uses for every video. Scored both as they plot it (``cur_t`` the camera centre)
   and inverted; per sequence the reading that wins most of ATE/spread, RPE rotation and direction medians
   is reported (the other is in the JSON).
 
-ms/frame is per sampled frame, odometry only; decoding (with the grey frames) is timed separately. Numbers on a shared machine are
-indicative.
+ms/frame is per sampled frame, odometry only; decoding (with the grey frames) is timed separately. Numbers
+on a shared machine are indicative.
 """
 
 from __future__ import annotations
@@ -81,12 +84,19 @@ class TimedScan:
             yield chunk
 
 
-def run_ours(video: Path, config: SeeTrekConfig) -> dict[str, Any]:
-    """seetrek_torch's odometry over the video: the pipeline's own :class:`CameraTracker`, chunk by chunk."""
+def run_ours(video: Path, config: SeeTrekConfig, jitter_seed: int | None = None) -> dict[str, Any]:
+    """seetrek_torch's odometry over the video: the pipeline's own :class:`CameraTracker`, chunk by chunk.
+
+    ``jitter_seed``: first add seeded uniform noise of width ``JITTER`` to the grey frames (a quarter of a grey
+    level), to see how far the poses move for inputs that differ by less than rounding.
+    """
     scan = TimedScan(video, config)
     indices, tracker, compute_s = [], None, 0.0
+    noise = None if jitter_seed is None else torch.Generator().manual_seed(jitter_seed)
     with torch.inference_mode():
         for chunk_indices, frames, grey in scan.chunks():
+            if noise is not None:
+                grey = grey + (torch.rand(grey.shape, generator=noise) - 0.5) * JITTER
             start = time.perf_counter()
             if tracker is None:
                 tracker = CameraTracker(config, *frames.shape[-2:])
@@ -152,10 +162,13 @@ def _ours(intrinsics: torch.Tensor, focal_factor: float = 1.0, **overrides: Any)
     return CONFIG.replace(intrinsics=k.tolist(), **overrides)
 
 
-def methods(intrinsics: torch.Tensor) -> list[tuple[str, Any]]:
-    """(name, runner of a video) of every method."""
+def methods(intrinsics: torch.Tensor, jitter: int = 0) -> list[tuple[str, Any]]:
+    """(name, runner of a video) of every method; ``jitter`` runs of ``ours`` on jittered grey frames."""
+    jittered = [(f"ours jitter {seed}", lambda video, seed=seed: run_ours(video, _ours(intrinsics), seed))
+                for seed in range(1, jitter + 1)]
     return [
         ("ours", lambda video: run_ours(video, _ours(intrinsics))),
+        *jittered,
         ("ours unit-scale", lambda video: run_ours(video, _ours(intrinsics, scale="unit"))),
         ("ours fast profile", lambda video: run_ours(video, _ours(intrinsics, **PROFILES["fast"]))),
         ("ours f+30%", lambda video: run_ours(video, _ours(intrinsics, 1.3))),
@@ -166,6 +179,7 @@ def methods(intrinsics: torch.Tensor) -> list[tuple[str, Any]]:
 
 
 METHODS = tuple(name for name, _ in methods(torch.eye(3)))
+JITTER = 0.001  # width of the grey frames' noise in the jittered runs, in [0, 1] grey units
 
 
 def _fmt(value: Any, spec: str) -> str:
@@ -265,6 +279,21 @@ def reach(rows: list[dict[str, Any]], sequences: dict[str, Any]) -> list[str]:
     return lines
 
 
+def spread(rows: list[dict[str, Any]]) -> list[str]:
+    """Per sequence, the median and range of ATE/spread over ``ours`` and its jittered runs, and how many
+    of them lose the step directions (p90 >= 60 degrees)."""
+    lines = []
+    for name in dict.fromkeys(row["sequence"] for row in rows):
+        runs = [r for r in rows if r["sequence"] == name and (r["method"] == "ours" or r["method"].startswith("ours jitter"))]
+        ates = sorted(r["ate_over_spread"] for r in runs if r.get("ate_over_spread") is not None)
+        if not ates:
+            continue
+        lost = sum(r.get("dir_p90_deg") is not None and r["dir_p90_deg"] >= 60 for r in runs)
+        lines.append(f"  {name}: ATE/spread median {np.median(ates):.3f} ({ates[0]:.3f}-{ates[-1]:.3f}) over "
+                     f"{len(ates)} runs; directions lost (p90 >= 60 deg) in {lost}")
+    return lines
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--frames", type=int, help="limit every sequence to its first N frames")
@@ -277,6 +306,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="torch and OpenCV threads (default: theirs, every core); 1 keeps timings stable on a "
                              "busy machine, where spinning thread pools lose most of their time")
     parser.add_argument("--json", type=Path, help=f"results file (default {DEFAULT_JSON}; smoke: in the cache)")
+    parser.add_argument("--jitter", type=int, default=0,
+                        help=f"also run ours N times on grey frames with seeded noise of width {JITTER}, and print "
+                             "the spread of the results (default 0)")
     args = parser.parse_args(argv)
     names = args.sequences.split(",") if args.sequences else list(SMOKE_SEQUENCES if args.smoke else SEQUENCES)
     unknown = [name for name in names if name not in SEQUENCES]
@@ -284,6 +316,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error(f"unknown sequence(s) {unknown}; known: {', '.join(SEQUENCES)}")
     if args.frames is not None and args.frames < 2:
         parser.error("--frames must be >= 2")
+    if args.jitter < 0:
+        parser.error("--jitter must be >= 0")
     chosen = args.methods.split(",") if args.methods else list(METHODS)
     unknown = [name for name in chosen if name not in METHODS]
     if unknown:
@@ -317,8 +351,8 @@ def main(argv: list[str] | None = None) -> int:
                            **{k: v for k, v in rendered.meta.items() if k not in ("sequence",)}}
         print(f"{name}: {len(gt_all)} frames {'(cached)' if cached else f'rendered in {render_s:.1f} s'}",
               file=sys.stderr)
-        for method, run in methods(rendered.intrinsics):
-            if method not in args.chosen:
+        for method, run in methods(rendered.intrinsics, args.jitter):
+            if method not in args.chosen and not method.startswith("ours jitter"):
                 continue
             method_start = time.perf_counter()
             row = {"sequence": name, "method": method, **evaluate(run(rendered.video), gt_all, sequence.degenerate)}
@@ -330,10 +364,12 @@ def main(argv: list[str] | None = None) -> int:
     lines = reach(rows, sequences)
     if lines:
         print("\n".join(["", "issue 3 targets, ours and reference with the true intrinsics:", *lines]))
+    if args.jitter:
+        print("\n".join(["", f"spread of ours over the plain run and {args.jitter} jittered ones:", *spread(rows)]))
     print(f"\ntotal {total_s:.0f} s")
     results = {
         "settings": {"interval": CONFIG.interval, "fps": FPS, "size": list(args.size), "frames": args.frames,
-                     "smoke": args.smoke, "methods": args.chosen},
+                     "smoke": args.smoke, "methods": args.chosen, "jitter": args.jitter, "jitter_width": JITTER},
         "environment": {"python": platform.python_version(), "torch": torch.__version__, "opencv": cv2.__version__,
                         "evo": evo.__version__, "torch_threads": torch.get_num_threads(),
                         "opencv_threads": cv2.getNumThreads(), "machine": platform.machine()},

@@ -14,7 +14,7 @@ pytest.importorskip("evo")
 pytest.importorskip("cv2")
 
 ROOT = Path(__file__).resolve().parents[1]
-METHODS = {"ours", "ours unit-scale", "ours fast profile", "ours f+30%", "ours f-30%", "reference", "reference KITTI-K"}
+METHODS = {"ours", "ours jitter 1", "ours unit-scale", "ours fast profile", "ours f+30%", "ours f-30%", "reference", "reference KITTI-K"}
 METRICS = {"ate_rmse", "ate_over_spread", "rpe_rot_median_deg", "rpe_rot_p90_deg", "rot_over_5deg_share",
            "dir_median_deg", "dir_p90_deg", "nan_poses", "path_length", "ms_per_frame", "decode_ms_per_frame"}
 
@@ -22,10 +22,10 @@ METRICS = {"ate_rmse", "ate_over_spread", "rpe_rot_median_deg", "rpe_rot_p90_deg
 def test_benchmark_smoke_run(tmp_path):
     results = tmp_path / "odometry.json"
     env = {**os.environ, "SEETREK_CACHE_DIR": str(tmp_path / "cache")}
-    run = subprocess.run([sys.executable, "benchmarks/bench_odometry.py", "--smoke", "--json", str(results)],
+    run = subprocess.run([sys.executable, "benchmarks/bench_odometry.py", "--smoke", "--jitter", "1", "--json", str(results)],
                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
-    assert "ATE/sprd" in run.stdout
+    assert "ATE/sprd" in run.stdout and "spread of ours over the plain run and 1 jittered ones" in run.stdout
     data = json.loads(results.read_text())
     assert set(data) >= {"settings", "environment", "sequences", "results", "total_s"}
     assert set(data["sequences"]) == {"tum_fr1_xyz", "smooth"}
@@ -40,5 +40,7 @@ def test_benchmark_smoke_run(tmp_path):
             interval = PROFILES["fast"]["interval"] if row["method"] == "ours fast profile" else 4
             sampled = -(-40 // interval)
             assert row["nan_poses"] == 0 and row["steps"] == sampled - 1 and row["sampled"] == sampled
+    by_run = {(row["sequence"], row["method"]): row for row in rows}
+    assert any(by_run[s, "ours"]["ate_rmse"] != by_run[s, "ours jitter 1"]["ate_rmse"] for s in data["sequences"])
     # renders are cached outside the repository, under the given cache dir
     assert len(list((tmp_path / "cache" / "bench").glob("*/video.mp4"))) == 2
