@@ -311,16 +311,16 @@ def test_grey_stream_is_the_luma_of_the_same_frames(clip, reader):
     with open_video(clip, reader=reader) as source:
         indices, rgb, grey = grey_scan(source, 4, size)
         expected_indices, expected_rgb = scan(source, 4)
+        from_ffmpeg = getattr(source, "_grey_faithful", {})
     assert torch.equal(indices, expected_indices) and torch.equal(rgb, expected_rgb)
     assert grey.dtype == torch.float32 and grey.shape == (len(indices), 1, *size)
     assert 0 <= grey.min() and grey.max() <= 1
     luma = grey_frames(rgb, size)
     if reader == "decord":  # frames of other readers are made grey in torch
         assert torch.equal(grey, luma)
-    else:  # FFmpeg's, whose luma is ~1 grey level brighter than the luma of its RGB
-        difference = grey - luma
-        assert difference.abs().mean() < 0.01 and 0 < difference.mean() < 0.01
-        assert not torch.equal(grey, luma)
+    else:  # FFmpeg's, ~1 grey level from the luma of its RGB
+        assert list(from_ffmpeg.values()) == [True]
+        assert (grey - luma).abs().mean() < 0.01 and not torch.equal(grey, luma)
 
 
 def test_grey_stream_of_a_tensor_is_its_luma(frames):
