@@ -378,12 +378,12 @@ class _PyAVVideo(VideoSource):
         if size is None or (frame.height, frame.width) != (self._info.height, self._info.width):
             return None
         kind = (*_colour_kind(frame), size)
-        faithful = self._grey_faithful.get(kind)
-        if faithful is None:
-            grey = _decoder_grey(frame, size, reformatter)
-            faithful = self._grey_faithful[kind] = _grey_is_faithful(grey, rgb)
-            return grey if faithful else None
-        return _decoder_grey(frame, size, reformatter) if faithful else None
+        if self._grey_faithful.get(kind) is False:
+            return None
+        grey = _decoder_grey(frame, size, reformatter)
+        if kind not in self._grey_faithful:
+            self._grey_faithful[kind] = _grey_is_faithful(grey, rgb)
+        return grey if self._grey_faithful[kind] else None
 
     def _pictures(self, grey_size: tuple[int, int] | None) -> Callable[[av.VideoFrame], tuple[Tensor, Tensor | None]]:
         """A scan's conversion of each frame to RGB and grey, each through an FFmpeg context of its own
