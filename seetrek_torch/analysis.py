@@ -40,9 +40,6 @@ class CameraTracker:
         self.features = features if features is not None else BinaryFeatures(max_keypoints=config.max_features)
         scaled = scale_intrinsics(self.intrinsics, self.size[1] / width, self.size[0] / height)
         self.odometry = Odometry(scaled, scale=config.scale)
-        self.rotations: list[torch.Tensor] = []
-        self.centers: list[torch.Tensor] = []
-        self.status: list[int] = []
 
     def describe(self, grey: torch.Tensor) -> dict[str, torch.Tensor]:
         """Keypoints of a chunk of grey frames (B, 1, h, w) at ``size``: the stateless half, safe in another thread."""
@@ -52,10 +49,7 @@ class CameraTracker:
         """Chain the poses of a chunk described by :meth:`describe`, in frame order."""
         for b in range(found["mask"].shape[0]):
             keep = found["mask"][b]
-            rotation, center, step = self.odometry.update(found["keypoints"][b][keep], found["descriptors"][b][keep])
-            self.rotations.append(rotation)
-            self.centers.append(center)
-            self.status.append(int(step))
+            self.odometry.update(found["keypoints"][b][keep], found["descriptors"][b][keep])
 
     def update(self, grey: torch.Tensor) -> None:
         """Track a chunk of consecutive sampled grey frames (B, 1, h, w) at ``size``."""
@@ -63,11 +57,8 @@ class CameraTracker:
 
     def poses(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """rotations (M, 3, 3) float32 camera-to-world, centres (M, 3) float32, status (M,) int8."""
-        return (
-            torch.stack(self.rotations).float(),
-            torch.stack(self.centers).float(),
-            torch.tensor(self.status, dtype=torch.int8),
-        )
+        rotations, centers, status = self.odometry.trajectory()
+        return rotations.float(), centers.float(), status
 
 
 def _sampled_chunks(source, config: SeeTrekConfig, grey_size: tuple[int, int], progress):

@@ -13,6 +13,7 @@ from kornia.geometry.epipolar import find_essential, motion_from_essential_choos
 __all__ = [
     "EssentialFit",
     "essential_ransac",
+    "translation_axes",
     "nearest_rotation",
     "rotation_from_bearings",
     "rotation_ransac",
@@ -24,19 +25,30 @@ __all__ = [
 
 @dataclass
 class EssentialFit:
-    """An essential matrix (3, 3) with ``x2^T E x1 = 0`` in normalised coordinates, and its (P,) inliers."""
+    """An essential matrix (3, 3) with ``x2^T E x1 = 0`` in normalised coordinates, its (P,) inliers and MSAC score."""
 
     matrix: torch.Tensor
     inliers: torch.Tensor
+    score: float
 
 
-def _best_candidate(candidates: torch.Tensor, n1: torch.Tensor, n2: torch.Tensor, threshold: float):
-    """Of essential candidates (C, 3, 3), the one of best MSAC score on all points, and its inliers."""
+def translation_axes(essentials: torch.Tensor) -> torch.Tensor:
+    """Unit translation axes (..., 3) of essential matrices (..., 3, 3): ``t`` with ``t^T E = 0``, up to sign."""
+    return torch.linalg.svd(essentials)[0][..., :, 2]
+
+
+def _msac(candidates: torch.Tensor, n1: torch.Tensor, n2: torch.Tensor, threshold: float):
+    """MSAC scores (C,) of essential candidates (C, 3, 3) on all points, and their Sampson errors (C, P)."""
     c = candidates.shape[0]
     error = sampson_epipolar_distance(n1.expand(c, -1, -1), n2.expand(c, -1, -1), candidates, squared=True)
-    score = (1 - (error / threshold**2).clamp(max=1)).sum(dim=1)
+    return (1 - (error / threshold**2).clamp(max=1)).sum(dim=1), error
+
+
+def _best_candidate(candidates: torch.Tensor, n1: torch.Tensor, n2: torch.Tensor, threshold: float) -> EssentialFit:
+    """Of essential candidates (C, 3, 3), the one of best MSAC score on all points."""
+    score, error = _msac(candidates, n1, n2, threshold)
     best = int(score.argmax())
-    return candidates[best], error[best] <= threshold**2
+    return EssentialFit(candidates[best], error[best] <= threshold**2, float(score[best]))
 
 
 def essential_ransac(
@@ -47,12 +59,18 @@ def essential_ransac(
     batch: int = 16,
     max_rounds: int = 8,
     confidence: float = 0.999,
-) -> Optional[EssentialFit]:
-    """Robust essential matrix from normalised correspondences.
+    rival_angle_deg: float = 30.0,
+) -> tuple[Optional[EssentialFit], Optional[EssentialFit]]:
+    """Robust essential matrix from normalised correspondences, and its best rival of another motion.
 
     Rounds of ``batch`` five-point samples are solved at once with Kornia's Nister solver and scored by
     MSAC on the Sampson distance; rounds stop once ``confidence`` is reached for the best inlier ratio.
     The winner is polished by a least-squares solve on its inliers (kept only if it scores better).
+
+    The rival is the best-scoring candidate whose translation axis lies more than ``rival_angle_deg``
+    from the winner's. When most points lie on one plane, two motions explain them (the plane's two
+    homography decompositions) and their scores differ by a few percent at most; which one wins the
+    sampling is then chance, and only later views tell them apart.
 
     Args:
         n1, n2: (P, 2) normalised image coordinates ``K^-1 [u, v, 1]``, P >= 5.
@@ -60,32 +78,49 @@ def essential_ransac(
         generator: random source, for determinism.
 
     Returns:
-        The fit, or None when no candidate is finite.
+        The fit and the rival; the fit is None when no candidate is finite, the rival when none is that far.
     """
     num = n1.shape[0]
     p1, p2 = n1.double()[None], n2.double()[None]
     best: Optional[EssentialFit] = None
+    seen = []
     for round_ in range(max_rounds):
         samples = torch.rand(batch, num, generator=generator).argsort(dim=1)[:, :5]
         candidates = find_essential(p1[0][samples], p2[0][samples]).reshape(-1, 3, 3)
         candidates = candidates[torch.isfinite(candidates).flatten(1).all(dim=1)]
         if candidates.shape[0] == 0:
             continue
-        matrix, inliers = _best_candidate(candidates, p1, p2, threshold)
-        if best is None or int(inliers.sum()) > int(best.inliers.sum()):
-            best = EssentialFit(matrix, inliers)
+        seen.append(candidates)
+        fit = _best_candidate(candidates, p1, p2, threshold)
+        if best is None or int(fit.inliers.sum()) > int(best.inliers.sum()):
+            best = fit
         ratio = float(best.inliers.sum()) / num
         needed = math.log(1 - confidence) / math.log(max(1 - ratio**5, 1e-12))
         if (round_ + 1) * batch >= needed:
             break
     if best is None:
-        return None
-    if int(best.inliers.sum()) > 5:
-        refit = find_essential(p1[:, best.inliers], p2[:, best.inliers]).reshape(-1, 3, 3)
-        refit = torch.cat([best.matrix[None], refit[torch.isfinite(refit).flatten(1).all(dim=1)]])
-        matrix, inliers = _best_candidate(refit, p1, p2, threshold)
-        best = EssentialFit(matrix, inliers)
-    return best
+        return None, None
+    best = _polished(best, p1, p2, threshold)
+    axis, cosine = translation_axes(best.matrix), math.cos(math.radians(rival_angle_deg))
+
+    def far(candidates: torch.Tensor) -> torch.Tensor:
+        return candidates[(translation_axes(candidates) @ axis).abs() < cosine]
+
+    others = far(torch.cat(seen))
+    if others.shape[0] == 0:
+        return best, None
+    return best, _polished(_best_candidate(others, p1, p2, threshold), p1, p2, threshold, far)
+
+
+def _polished(fit: EssentialFit, p1: torch.Tensor, p2: torch.Tensor, threshold: float, keep=None) -> EssentialFit:
+    """The fit or a least-squares solve on its inliers, whichever scores better; ``keep`` filters the solves."""
+    if int(fit.inliers.sum()) <= 5:
+        return fit
+    refit = find_essential(p1[:, fit.inliers], p2[:, fit.inliers]).reshape(-1, 3, 3)
+    refit = refit[torch.isfinite(refit).flatten(1).all(dim=1)]
+    if keep is not None:
+        refit = keep(refit)
+    return _best_candidate(torch.cat([fit.matrix[None], refit]), p1, p2, threshold)
 
 
 def nearest_rotation(matrix: torch.Tensor) -> torch.Tensor:

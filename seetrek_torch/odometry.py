@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field, replace
 from typing import Any, Optional
 
 import torch
 import torch.nn.functional as F
 
 from .epipolar import essential_ransac, nearest_rotation, pose_from_essential, rotation_ransac, triangulate_depths
-from .pose_refinement import refine_pnp, refine_pose, sampson_inliers
+from .pose_refinement import refine_pnp, refine_pose, sampson_inliers, sampson_score
 
 __all__ = ["StepStatus", "match_features", "Odometry", "SCALES"]
 
@@ -85,6 +86,39 @@ class _Keyframe:
     matches: int = 0  # matches of the first frame tracked against this keyframe
 
 
+Pose = tuple[torch.Tensor, torch.Tensor, StepStatus]  # rotation (3, 3), centre (3,), status
+
+
+@dataclass
+class _Track:
+    """One reading of the camera's motion: its keyframe and pose, and its poses not yet settled."""
+
+    rotation: torch.Tensor  # (3, 3) camera-to-world
+    center: torch.Tensor  # (3,)
+    keyframe: Optional[_Keyframe] = None
+    # the last pose against the keyframe, the next PnP's start; None: no motion yet
+    relative: Optional[tuple[torch.Tensor, torch.Tensor]] = None
+    held: int = 0
+    support: float = 0.0  # epipolar MSAC of its PnP poses on all matches since the tracks split
+    explained: bool = False  # its points of known depth gave the pose of the last frame
+    poses: list[Pose] = field(default_factory=list)
+
+    def fork(self) -> "_Track":
+        return replace(self, poses=list(self.poses))
+
+
+@dataclass
+class _Matched:
+    """A frame matched against a keyframe: index pairs (P, 2), unit bearings (P, 3) in both, the best
+    pure rotation (3, 3) and the median misfit of that rotation in pixels (the parallax)."""
+
+    pairs: torch.Tensor
+    b1: torch.Tensor
+    b2: torch.Tensor
+    rotation: torch.Tensor
+    parallax: float
+
+
 class Odometry:
     """Chains the poses of a stream of frames into camera-to-world poses.
 
@@ -99,12 +133,20 @@ class Odometry:
       ``keyframe_parallax_px`` with ``scale="relative"``, where the two-view pose seeds the depths of
       all later PnP steps and must not come from a baseline too short to fix the translation, and
       below ``min_parallax_px`` with ``scale="unit"``, where each step stands alone;
-    - else the essential matrix (5-point RANSAC, cheirality) gives the motion, at the length of the
-      last step (``scale="relative"``) or unit length (``scale="unit"``, the paper's choice).
+    - else the essential matrix (5-point RANSAC, cheirality) gives the motion at unit length; with
+      ``scale="relative"`` the depths it triangulates carry that scale on through the PnP steps, with
+      ``scale="unit"`` (the paper's choice) every step has it.
 
     A frame becomes the keyframe once its parallax reaches ``keyframe_parallax_px`` or its matches
     drop below ``rekey_fraction`` of the keyframe's; its pose is then polished on the Sampson error
     and its points triangulated.
+
+    Near-planar views: when a two-view step's best rival motion (another translation axis) scores
+    within ``rival_ratio`` of the winner, both are followed (``scale="relative"``) as two tracks, each
+    with its own depths, and the one whose PnP steps explain more points over the next
+    ``split_frames`` frames is kept (earlier, once the other explains fewer than ``1 - split_margin``
+    of its points after ``split_min_frames``). Meanwhile :meth:`update` returns the pose of the track
+    ahead, and :meth:`trajectory` gives the kept track's poses for those frames.
 
     ``update(keypoints (N, 2), descriptors (N, D))`` returns the frame's rotation (3, 3) camera-to-world,
     camera centre (3,) and :class:`StepStatus`; never NaN.
@@ -131,6 +173,11 @@ class Odometry:
         "pnp_min_inlier_ratio": 0.5,
         "pnp_confident_ratio": 0.9,
         "max_held": 2,
+        "rival_ratio": 0.9,
+        "rival_angle_deg": 30.0,
+        "split_frames": 12,
+        "split_min_frames": 3,
+        "split_margin": 0.05,
         "seed": 0,
     }
 
@@ -145,88 +192,144 @@ class Odometry:
         self._k_inv = torch.linalg.inv(self.intrinsics)
         self._focal = float(self.intrinsics[0, 0])
         self._generator = torch.Generator().manual_seed(self.conf["seed"])
-        self._keyframe: Optional[_Keyframe] = None
-        self._rotation = torch.eye(3, dtype=torch.float64)
-        self._center = torch.zeros(3, dtype=torch.float64)
-        self._step_length = 1.0  # length of the last two-view step, for the next one without depths
-        # the last pose against the keyframe, the next PnP's start; None: no motion yet
-        self._relative: Optional[tuple[torch.Tensor, torch.Tensor]] = None
-        self._held = 0
+        self._tracks = [_Track(torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64))]
+        self._forks: list[_Track] = []  # tracks split off during the current frame
+        self._split_age = 0  # frames since the tracks split
+        self._settled: list[Pose] = []
+
+    def update(self, keypoints: torch.Tensor, descriptors: torch.Tensor) -> Pose:
+        matched: dict[int, Optional[_Matched]] = {}
+        for track in self._tracks:
+            self._step(track, keypoints, descriptors, matched)
+        if self._forks:
+            self._tracks += self._forks
+            self._forks, self._split_age = [], 0
+            for track in self._tracks:
+                track.support = 0.0
+        rotation, center, status = self._leader().poses[-1]
+        self._settle()
+        return rotation.clone(), center.clone(), status
+
+    def trajectory(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Every frame's pose so far: rotations (M, 3, 3), centres (M, 3) float64, status (M,) int8.
+
+        While two readings of a near-planar start are followed, their frames have the leading one's poses.
+        """
+        poses = self._settled + self._leader().poses
+        if not poses:
+            return torch.zeros(0, 3, 3, dtype=torch.float64), torch.zeros(0, 3, dtype=torch.float64), torch.zeros(0, dtype=torch.int8)
+        rotations, centers, status = zip(*poses)
+        return torch.stack(rotations), torch.stack(centers), torch.tensor([int(s) for s in status], dtype=torch.int8)
+
+    def _leader(self) -> _Track:
+        """The track of most support since the split (the first on ties: the two-view winner)."""
+        return max(self._tracks, key=lambda track: track.support)
+
+    def _settle(self) -> None:
+        """Decide between split tracks once the evidence is in; move a lone track's poses to the settled ones.
+
+        A track whose own depths fail to explain a frame that another track's explain is dropped; when
+        all fail, each restarts from a two-view pose and there is nothing left to compare: the leader stays.
+        """
+        c = self.conf
+        if len(self._tracks) > 1:
+            self._split_age += 1
+            if self._split_age > 1:  # after the frame of the split itself, every track has depths
+                explained = [track for track in self._tracks if track.explained]
+                if len(explained) < len(self._tracks):
+                    self._tracks = explained or [self._leader()]
+        if len(self._tracks) > 1:
+            leader = self._leader()
+            behind = all(t.support < (1 - c["split_margin"]) * leader.support for t in self._tracks if t is not leader)
+            if self._split_age >= c["split_frames"] or (behind and self._split_age >= c["split_min_frames"]):
+                self._tracks = [leader]
+        if len(self._tracks) == 1:
+            self._settled += self._tracks[0].poses
+            self._tracks[0].poses.clear()
 
     def _bearings(self, points: torch.Tensor) -> torch.Tensor:
         rays = torch.cat([points.double(), torch.ones_like(points[:, :1], dtype=torch.float64)], 1) @ self._k_inv.T
         return rays / rays.norm(dim=1, keepdim=True)
 
-    def _new_keyframe(self, keypoints, descriptors, depths: Optional[torch.Tensor] = None) -> None:
-        if depths is None:
-            depths = torch.full((keypoints.shape[0],), float("nan"), dtype=torch.float64)
-        self._keyframe = _Keyframe(keypoints, descriptors, self._rotation, self._center, depths)
-        self._relative = None
-
-    def _result(self, status: StepStatus) -> tuple[torch.Tensor, torch.Tensor, StepStatus]:
-        return self._rotation.clone(), self._center.clone(), status
-
-    def _hold(self, keypoints, descriptors) -> tuple[torch.Tensor, torch.Tensor, StepStatus]:
-        self._held += 1
-        if self._held > self.conf["max_held"]:
-            # a cut to a new scene: start over from here, the pose continues where it was
-            self._new_keyframe(keypoints, descriptors)
-            self._held = 0
-        return self._result(StepStatus.HELD)
-
-    def update(self, keypoints: torch.Tensor, descriptors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, StepStatus]:
+    def _match(self, kf: _Keyframe, keypoints: torch.Tensor, descriptors: torch.Tensor) -> Optional[_Matched]:
         c = self.conf
-        if self._keyframe is None:
-            self._new_keyframe(keypoints, descriptors)
-            return self._result(StepStatus.FIRST)
-        kf = self._keyframe
         pairs = match_features(kf.descriptors, descriptors, c["ratio"], c["max_hamming"])
         if pairs.shape[0] < c["min_matches"]:
-            return self._hold(keypoints, descriptors)
-        self._held = 0
-        kf.matches = kf.matches or pairs.shape[0]
+            return None
         b1, b2 = self._bearings(kf.keypoints[pairs[:, 0]]), self._bearings(keypoints[pairs[:, 1]])
         rotation, residual = rotation_ransac(
             b1, b2, self._focal, c["ransac_threshold_px"], c["rotation_hypotheses"], self._generator
         )
-        parallax = float(residual.median())
-        rekey = parallax >= c["keyframe_parallax_px"] or pairs.shape[0] < c["rekey_fraction"] * kf.matches
-        known = kf.depths[pairs[:, 0]]
+        return _Matched(pairs, b1, b2, rotation, float(residual.median()))
+
+    def _new_keyframe(self, track: _Track, keypoints, descriptors, depths: Optional[torch.Tensor] = None) -> None:
+        if depths is None:
+            depths = torch.full((keypoints.shape[0],), float("nan"), dtype=torch.float64)
+        track.keyframe = _Keyframe(keypoints, descriptors, track.rotation, track.center, depths)
+        track.relative = None
+
+    def _result(self, track: _Track, status: StepStatus) -> None:
+        track.poses.append((track.rotation, track.center, status))
+
+    def _hold(self, track: _Track, keypoints, descriptors) -> None:
+        track.held += 1
+        if track.held > self.conf["max_held"]:
+            # a cut to a new scene: start over from here, the pose continues where it was
+            self._new_keyframe(track, keypoints, descriptors)
+            track.held = 0
+        self._result(track, StepStatus.HELD)
+
+    def _step(self, track: _Track, keypoints, descriptors, matched: dict[int, Optional[_Matched]]) -> None:
+        """Move ``track`` to the frame; matches against a keyframe that tracks share are made once."""
+        c = self.conf
+        kf, track.explained = track.keyframe, False
+        if kf is None:
+            self._new_keyframe(track, keypoints, descriptors)
+            return self._result(track, StepStatus.FIRST)
+        # split tracks that rekeyed on the same frame hold keyframes of the same features
+        if id(kf.descriptors) not in matched:
+            matched[id(kf.descriptors)] = self._match(kf, keypoints, descriptors)
+        m = matched[id(kf.descriptors)]
+        if m is None:
+            return self._hold(track, keypoints, descriptors)
+        track.held = 0
+        kf.matches = kf.matches or m.pairs.shape[0]
+        rekey = m.parallax >= c["keyframe_parallax_px"] or m.pairs.shape[0] < c["rekey_fraction"] * kf.matches
+        known = kf.depths[m.pairs[:, 0]]
         if c["scale"] == "relative" and int(torch.isfinite(known).sum()) >= c["min_pnp_points"]:
-            tracked = self._pnp_step(pairs, b1, b2, known, rekey, keypoints, descriptors)
-            if tracked is not None:
-                return tracked
-        if parallax < c["keyframe_parallax_px" if c["scale"] == "relative" else "min_parallax_px"]:
-            return self._rotation_step(rotation, rekey, keypoints, descriptors)
-        return self._essential_step(pairs, b1, b2, keypoints, descriptors)
+            if self._pnp_step(track, m, known, rekey, keypoints, descriptors):
+                return
+        if m.parallax < c["keyframe_parallax_px" if c["scale"] == "relative" else "min_parallax_px"]:
+            return self._rotation_step(track, m.rotation, rekey, keypoints, descriptors)
+        self._essential_step(track, m, keypoints, descriptors)
 
-    def _set_pose(self, rotation: torch.Tensor, translation: torch.Tensor) -> None:
+    def _set_pose(self, track: _Track, rotation: torch.Tensor, translation: torch.Tensor) -> None:
         """Pose from the motion relative to the keyframe, ``X_new = R X_kf + t``."""
-        kf = self._keyframe
+        kf = track.keyframe
         # back onto SO(3): over thousands of chained steps, rounding would drift the product off it
-        self._rotation = nearest_rotation(kf.rotation @ rotation.T)
-        self._center = kf.center - self._rotation @ translation
+        track.rotation = nearest_rotation(kf.rotation @ rotation.T)
+        track.center = kf.center - track.rotation @ translation
 
-    def _rotation_step(self, rotation, rekey, keypoints, descriptors):
-        self._set_pose(rotation, torch.zeros(3, dtype=torch.float64))
+    def _rotation_step(self, track, rotation, rekey, keypoints, descriptors) -> None:
+        self._set_pose(track, rotation, torch.zeros(3, dtype=torch.float64))
         if rekey:
             # the view is leaving the keyframe (a pan): move the keyframe, depths are lost
-            self._new_keyframe(keypoints, descriptors)
-        return self._result(StepStatus.ROTATION)
+            self._new_keyframe(track, keypoints, descriptors)
+        self._result(track, StepStatus.ROTATION)
 
-    def _rekey(self, rotation, translation, pairs, b1, b2, n1, n2, keypoints, descriptors):
+    def _rekey(self, track, rotation, translation, pairs, b1, b2, n1, n2, keypoints, descriptors) -> None:
         """Make the current frame the keyframe, with depths triangulated against the old one and carried over."""
         c = self.conf
         length = translation.norm()
         # the two-view polish of the whole pose, free of the old depths' noise
         rotation, direction = refine_pose(rotation, translation / length, n1, n2, c["refine_iterations"])
         translation = direction * length
-        self._set_pose(rotation, translation)
+        self._set_pose(track, rotation, translation)
         _, z2 = triangulate_depths(b1, b2, rotation, translation, c["min_triangulation_deg"])
         # a point of known depth that the new pose still explains carries it over (moved into the new
         # camera), averaged with its new triangulation: replacing it would restart the scale's noise at
         # every new keyframe (benchmarks/NOTES.md, entry 18)
-        known = self._keyframe.depths[pairs[:, 0]]
+        known = track.keyframe.depths[pairs[:, 0]]
         moved = (b1 * (known / b1[:, 2])[:, None]) @ rotation.T + translation
         misfit = (moved[:, :2] / moved[:, 2:] - n2).norm(dim=1) * self._focal
         carried = torch.isfinite(known) & (moved[:, 2] > 0) & (misfit < c["pnp_threshold_px"])
@@ -234,20 +337,20 @@ class Odometry:
         z2 = torch.where(carried, fused, z2)
         depths = torch.full((keypoints.shape[0],), float("nan"), dtype=torch.float64)
         depths[pairs[:, 1]] = z2
-        self._new_keyframe(keypoints, descriptors, depths)
-        return self._result(StepStatus.TRACKED)
+        self._new_keyframe(track, keypoints, descriptors, depths)
+        self._result(track, StepStatus.TRACKED)
 
-    def _pnp_step(self, pairs, b1, b2, known, rekey, keypoints, descriptors):
-        """Pose from the keyframe's points of known depth; None when they do not explain the view."""
+    def _pnp_step(self, track: _Track, m: _Matched, known, rekey, keypoints, descriptors) -> bool:
+        """Pose from the keyframe's points of known depth; False when they do not explain the view."""
         c = self.conf
         have = torch.isfinite(known)
-        points = b1[have] * (known[have] / b1[have, 2])[:, None]
-        n2 = b2[:, :2] / b2[:, 2:]
+        points = m.b1[have] * (known[have] / m.b1[have, 2])[:, None]
+        n2 = m.b2[:, :2] / m.b2[:, 2:]
         best = None
         # the last pose against this keyframe is the natural start; no motion is the fallback when
         # that start explains too few points (it can sit in the wrong basin of a near-planar view)
         no_motion = (torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64))
-        for start_r, start_t in [no_motion] if self._relative is None else [self._relative, no_motion]:
+        for start_r, start_t in [no_motion] if track.relative is None else [track.relative, no_motion]:
             r, t, error = refine_pnp(start_r, start_t, points, n2[have], c["pnp_iterations"])
             inliers = int((error * self._focal < c["pnp_threshold_px"]).sum())
             if torch.isfinite(t).all() and (best is None or inliers > best[2]):
@@ -255,36 +358,65 @@ class Odometry:
             if best is not None and best[2] >= c["pnp_confident_ratio"] * int(have.sum()):
                 break
         if best is None or best[2] < max(c["min_pnp_points"], c["pnp_min_inlier_ratio"] * int(have.sum())):
-            return None
+            return False
         rotation, translation = best[0], best[1]
-        self._relative = (rotation, translation)
-        if not rekey:
-            self._set_pose(rotation, translation)
-            return self._result(StepStatus.TRACKED)
-        n1 = b1[:, :2] / b1[:, 2:]
+        track.relative, track.explained = (rotation, translation), True
+        n1 = m.b1[:, :2] / m.b1[:, 2:]
         threshold = c["ransac_threshold_px"] / self._focal
+        if len(self._tracks) > 1:
+            # the evidence between split tracks: the epipolar fit of the pose on all the matches, the same
+            # points for every track (its own points of known depth would favour the track with more)
+            track.support += sampson_score(rotation, translation, n1, n2, threshold)
+        if not rekey:
+            self._set_pose(track, rotation, translation)
+            self._result(track, StepStatus.TRACKED)
+            return True
         fit = sampson_inliers(rotation, translation, n1, n2, threshold)
         if int(fit.sum()) < c["min_inliers"] or translation.norm() == 0:
-            self._set_pose(rotation, translation)
-            return self._result(StepStatus.TRACKED)
-        return self._rekey(rotation, translation, pairs[fit], b1[fit], b2[fit], n1[fit], n2[fit], keypoints, descriptors)
+            self._set_pose(track, rotation, translation)
+            self._result(track, StepStatus.TRACKED)
+            return True
+        self._rekey(track, rotation, translation, m.pairs[fit], m.b1[fit], m.b2[fit], n1[fit], n2[fit],
+                    keypoints, descriptors)
+        return True
 
-    def _essential_step(self, pairs, b1, b2, keypoints, descriptors):
-        """Two-view pose when the keyframe has no known depths (start, after a pan or a cut)."""
-        c, kf = self.conf, self._keyframe
-        n1, n2 = b1[:, :2] / b1[:, 2:], b2[:, :2] / b2[:, 2:]
-        fit = essential_ransac(
-            n1, n2, c["ransac_threshold_px"] / self._focal, self._generator, c["ransac_batch"], c["ransac_rounds"]
+    def _essential_step(self, track: _Track, m: _Matched, keypoints, descriptors) -> None:
+        """Two-view pose when the keyframe has no known depths (start, after a pan or a cut).
+
+        A rival motion of nearly the winner's score is followed as a track of its own (class docstring).
+        """
+        c = self.conf
+        n1, n2 = m.b1[:, :2] / m.b1[:, 2:], m.b2[:, :2] / m.b2[:, 2:]
+        fit, rival = essential_ransac(
+            n1, n2, c["ransac_threshold_px"] / self._focal, self._generator, c["ransac_batch"], c["ransac_rounds"],
+            rival_angle_deg=c["rival_angle_deg"],
         )
+        forked, start = track.fork(), track.center
+        if not self._two_view(track, fit, m, n1, n2, keypoints, descriptors):
+            return self._hold(track, keypoints, descriptors)
+        splits = c["scale"] == "relative" and len(self._tracks) == 1 and not self._forks
+        if not (splits and rival is not None and rival.score >= c["rival_ratio"] * fit.score):
+            return
+        # the polish can carry the rival into the winner's motion: then it is no other reading
+        if self._two_view(forked, rival, m, n1, n2, keypoints, descriptors):
+            cosine = F.cosine_similarity(track.center - start, forked.center - start, dim=0)
+            if float(cosine) < math.cos(math.radians(c["rival_angle_deg"])):
+                self._forks.append(forked)
+
+    def _two_view(self, track: _Track, fit, m: _Matched, n1, n2, keypoints, descriptors) -> bool:
+        """Rekey ``track`` on an essential fit; False when the fit is too weak or puts the points behind."""
+        c = self.conf
         if fit is None or int(fit.inliers.sum()) < c["min_inliers"]:
-            return self._hold(keypoints, descriptors)
+            return False
         inliers = fit.inliers
-        x1, x2 = kf.keypoints[pairs[inliers, 0]], keypoints[pairs[inliers, 1]]
+        x1, x2 = track.keyframe.keypoints[m.pairs[inliers, 0]], keypoints[m.pairs[inliers, 1]]
         rotation, direction, in_front = pose_from_essential(fit.matrix, self.intrinsics, x1, x2)
         if in_front < c["min_inliers"] // 2 or not (torch.isfinite(rotation).all() and torch.isfinite(direction).all()):
-            return self._hold(keypoints, descriptors)
-        length = 1.0 if c["scale"] == "unit" else self._step_length
-        return self._rekey(
-            rotation, direction * length, pairs[inliers], b1[inliers], b2[inliers], n1[inliers], n2[inliers],
-            keypoints, descriptors,
+            return False
+        # unit length, with either scale: carrying the last step's length over to a restart after a pan or
+        # a lost track was tried and made the fast walk's ATE/spread worse (0.40 -> 0.61, NOTES.md entry 36)
+        self._rekey(
+            track, rotation, direction, m.pairs[inliers], m.b1[inliers], m.b2[inliers], n1[inliers],
+            n2[inliers], keypoints, descriptors,
         )
+        return True

@@ -12,7 +12,7 @@ import math
 import numpy as np
 import torch
 
-__all__ = ["refine_pose", "refine_pnp", "sampson_inliers"]
+__all__ = ["refine_pose", "refine_pnp", "sampson_inliers", "sampson_score"]
 
 _EPS = 1e-6  # central-difference step of the two-view Jacobian
 _DAMPING = 1e-12  # keeps the normal equations solvable when a direction is unobserved
@@ -193,11 +193,22 @@ def refine_pnp(
     return torch.from_numpy(r), torch.from_numpy(t), torch.from_numpy(norms)
 
 
+def _sampson_errors(rotation: torch.Tensor, translation: torch.Tensor, n1: torch.Tensor, n2: torch.Tensor) -> np.ndarray:
+    """(P,) absolute Sampson distances of normalised correspondences (P, 2) to the pose's epipolar geometry."""
+    t = _array(translation)
+    direction = t / max(float(np.linalg.norm(t)), 1e-15)
+    return np.abs(_sampson(_array(rotation), direction, _homogeneous(n1), _homogeneous(n2)))
+
+
 def sampson_inliers(
     rotation: torch.Tensor, translation: torch.Tensor, n1: torch.Tensor, n2: torch.Tensor, threshold: float
 ) -> torch.Tensor:
     """(P,) bool: correspondences within ``threshold`` (normalised units) of the pose's epipolar geometry."""
-    t = _array(translation)
-    direction = t / max(float(np.linalg.norm(t)), 1e-15)
-    error = _sampson(_array(rotation), direction, _homogeneous(n1), _homogeneous(n2))
-    return torch.from_numpy(np.abs(error) <= threshold)
+    return torch.from_numpy(_sampson_errors(rotation, translation, n1, n2) <= threshold)
+
+
+def sampson_score(
+    rotation: torch.Tensor, translation: torch.Tensor, n1: torch.Tensor, n2: torch.Tensor, threshold: float
+) -> float:
+    """MSAC score of the pose on correspondences (P, 2): the sum of ``1 - min(d / threshold, 1)^2``."""
+    return float((1 - np.minimum(_sampson_errors(rotation, translation, n1, n2) / threshold, 1) ** 2).sum())

@@ -178,3 +178,100 @@ def test_matcher_equals_kornias_smnn_on_binary_descriptors():
     # the Hamming bound drops the noisy half
     bounded = match_features(a, b, 0.9, 0.1)
     assert len(bounded) < len(ours) and bool((order[bounded[:, 1]] == bounded[:, 0]).all())
+
+
+# A floor seen from above, with a dozen points off it: the near-planar view in which two camera motions
+# explain two views almost equally (the plane's two homography decompositions).
+FLOOR_K = torch.tensor([[400.0, 0, 320], [0, 400, 240], [0, 0, 1]], dtype=torch.float64)
+
+
+def floor_world(off_floor: int = 12):
+    """World points (P, 3) on the floor y = 1.5 and off it, and a +-1 descriptor (P, 256) for each."""
+    g = torch.Generator().manual_seed(0)
+    floor = torch.stack([torch.rand(400, generator=g) * 8 - 4, torch.full((400,), 1.5), torch.rand(400, generator=g) * 8 + 2], 1)
+    off = torch.stack([torch.rand(off_floor, generator=g) * 4 - 2, torch.rand(off_floor, generator=g) * 2 - 1,
+                       torch.rand(off_floor, generator=g) * 4 + 4], 1)
+    points = torch.cat([floor, off]).double()
+    return points, torch.where(torch.rand(points.shape[0], 256, generator=g) < 0.5, 1.0, -1.0)
+
+
+def floor_path(frames: int = 24):
+    """Camera-to-world rotation (3, 3), pitched 30 deg down, and centres (frames, 3): sideways, then forward."""
+    pitch = math.radians(30)
+    down = torch.tensor([[1, 0, 0], [0, math.cos(pitch), -math.sin(pitch)], [0, math.sin(pitch), math.cos(pitch)]],
+                        dtype=torch.float64)
+    steps = torch.tensor([[0.12, 0.0, 0.0]] * 8 + [[0.02, 0.04, 0.07]] * (frames - 9), dtype=torch.float64)
+    return down.T, torch.cat([torch.zeros(1, 3, dtype=torch.float64), steps.cumsum(0)])
+
+
+def run_on_floor(seed: int, **conf):
+    """Odometry over the floor path with pixel noise (0.3 px): the poses update() returned, the trajectory,
+    and the ground-truth centres in the first camera."""
+    points, descriptors = floor_world()
+    rotation, centers = floor_path()
+    noise = torch.Generator().manual_seed(100 + seed)
+    odometry = Odometry(FLOOR_K, seed=seed, **conf)
+    returned = []
+    for center in centers:
+        camera = (points - center) @ rotation
+        pixels = camera @ FLOOR_K.T
+        pixels = pixels[:, :2] / pixels[:, 2:] + torch.randn(points.shape[0], 2, generator=noise, dtype=torch.float64) * 0.3
+        seen = (camera[:, 2] > 0.1) & (pixels >= 0).all(1) & (pixels[:, 0] < 640) & (pixels[:, 1] < 480)
+        returned.append(odometry.update(pixels[seen].float(), descriptors[seen]))
+    return returned, odometry.trajectory(), (centers - centers[0]) @ rotation
+
+
+def worst_step_direction_deg(est_c: torch.Tensor, gt_c: torch.Tensor) -> float:
+    steps = [(est_c[i] - est_c[i - 1], gt_c[i] - gt_c[i - 1]) for i in range(1, len(gt_c))]
+    return max(angle_between_deg(est, gt) for est, gt in steps if est.norm() > 0)
+
+
+def test_essential_rival_is_close_on_a_plane_and_far_behind_in_depth():
+    from seetrek_torch.epipolar import essential_ransac, translation_axes
+
+    g = torch.Generator().manual_seed(1)
+    motion = torch.tensor([0.3, 0.0, 0.05], dtype=torch.float64)
+    for planar in (True, False):
+        xy = torch.rand(300, 2, generator=g, dtype=torch.float64) * 4 - 2
+        z = 4 + 0.3 * xy[:, 1] if planar else 3 + torch.rand(300, generator=g, dtype=torch.float64) * 5
+        points = torch.cat([xy, z[:, None]], 1)
+        moved = points + motion
+        n1, n2 = points[:, :2] / points[:, 2:], moved[:, :2] / moved[:, 2:]
+        fit, rival = essential_ransac(n1, n2, 0.5 / 400, torch.Generator().manual_seed(0))
+        assert rival is not None
+        axes = [translation_axes(fit.matrix), translation_axes(rival.matrix)]
+        off = [min(angle_between_deg(axis, motion), angle_between_deg(-axis, motion)) for axis in axes]
+        assert min(off) < 2 and max(off) > 30
+        if planar:
+            assert rival.score > 0.98 * fit.score  # a plane cannot tell the two motions apart
+        else:
+            assert off[0] < 2 and rival.score < 0.5 * fit.score
+
+
+def test_near_planar_start_follows_both_motions_and_keeps_the_right_one():
+    unsplit = [worst_step_direction_deg(run_on_floor(seed, rival_ratio=1.01)[1][1], run_on_floor(seed)[2])
+               for seed in range(6)]
+    assert max(unsplit) > 90, "the scene must be one where the two-view winner is sometimes the wrong motion"
+    for seed in range(6):
+        returned, (rotations, centers, status), truth = run_on_floor(seed)
+        assert worst_step_direction_deg(centers, truth) < 10, seed
+        assert torch.isfinite(centers).all() and status.shape == (len(truth),)
+        if unsplit[seed] > 90:
+            # update() gave the two-view winner's poses while both were followed; the trajectory has the kept one's
+            frame = next(i for i, pose in enumerate(returned) if pose[2] == StepStatus.TRACKED)
+            assert angle_between_deg(returned[frame][1], truth[frame]) > 60
+            assert angle_between_deg(centers[frame], truth[frame]) < 10
+
+
+def test_trajectory_is_what_update_returned_without_a_split(features):
+    rotations, centers = synthetic.smooth_path(900)
+    k = default_intrinsics(*SIZE)
+    frames = synthetic.render_room(rotations[:40:4], centers[:40:4], k.float(), SIZE)
+    found = features(grey_frames(frames, SIZE))
+    odometry = Odometry(k, rival_ratio=1.01)
+    returned = [odometry.update(found["keypoints"][i][found["mask"][i]], found["descriptors"][i][found["mask"][i]])
+                for i in range(frames.shape[0])]
+    est_r, est_c, status = odometry.trajectory()
+    assert torch.equal(est_r, torch.stack([p[0] for p in returned]))
+    assert torch.equal(est_c, torch.stack([p[1] for p in returned]))
+    assert status.tolist() == [int(p[2]) for p in returned]
