@@ -53,7 +53,8 @@ class SeeTrekConfig:
             typical of the phone and RGB-D cameras behind ScanNet and ARKitScenes.
         odometry_width: frames wider than this are downscaled once for odometry (480: 640x480 video is
             tracked at 480x360, 0.56x the pixels for 1.1-1.5x the per-step error of full size).
-        max_features: keypoints per frame for odometry.
+        max_features: keypoints per frame for odometry (500: ~2 ms a frame less than 700 on one thread,
+            the same accuracy over jittered runs since near-planar starts are followed both ways).
         scale: ``"relative"`` scales each odometry step so that triangulated points keep their depth
             from one keyframe pair to the next (the path's shape reflects how far the camera moved);
             ``"unit"`` gives every translated step unit length, as in the paper.
@@ -82,7 +83,7 @@ class SeeTrekConfig:
     intrinsics: Any = None
     fov_degrees: float = 60.0
     odometry_width: int = 480
-    max_features: int = 700
+    max_features: int = 500
     scale: str = "relative"
     bev_plane: str = "xz"
     reader: str = "auto"
