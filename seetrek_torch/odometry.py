@@ -142,11 +142,12 @@ class Odometry:
     and its points triangulated.
 
     Near-planar views: when a two-view step's best rival motion (another translation axis) scores
-    within ``rival_ratio`` of the winner, both are followed (``scale="relative"``) as two tracks, each
-    with its own depths, and the one whose PnP steps explain more points over the next
-    ``split_frames`` frames is kept (earlier, once the other explains fewer than ``1 - split_margin``
-    of its points after ``split_min_frames``). Meanwhile :meth:`update` returns the pose of the track
-    ahead, and :meth:`trajectory` gives the kept track's poses for those frames.
+    within ``rival_ratio`` of the winner and still differs from it after the polish, both are followed
+    (``scale="relative"``) as two tracks, each with its own depths. The evidence is the epipolar MSAC
+    of each track's PnP poses on all the matches (the same points for both). A track is dropped once it
+    trails by ``split_margin`` after ``split_min_frames``, when its depths fail to explain a frame that
+    the other's explain, or after ``split_frames``. Meanwhile :meth:`update` returns the pose of the
+    track ahead, and :meth:`trajectory` gives the kept track's poses for those frames.
 
     ``update(keypoints (N, 2), descriptors (N, D))`` returns the frame's rotation (3, 3) camera-to-world,
     camera centre (3,) and :class:`StepStatus`; never NaN.
@@ -217,7 +218,8 @@ class Odometry:
         """
         poses = self._settled + self._leader().poses
         if not poses:
-            return torch.zeros(0, 3, 3, dtype=torch.float64), torch.zeros(0, 3, dtype=torch.float64), torch.zeros(0, dtype=torch.int8)
+            empty = torch.zeros(0, dtype=torch.float64)
+            return empty.reshape(0, 3, 3), empty.reshape(0, 3), torch.zeros(0, dtype=torch.int8)
         rotations, centers, status = zip(*poses)
         return torch.stack(rotations), torch.stack(centers), torch.tensor([int(s) for s in status], dtype=torch.int8)
 

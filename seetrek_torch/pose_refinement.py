@@ -193,7 +193,9 @@ def refine_pnp(
     return torch.from_numpy(r), torch.from_numpy(t), torch.from_numpy(norms)
 
 
-def _sampson_errors(rotation: torch.Tensor, translation: torch.Tensor, n1: torch.Tensor, n2: torch.Tensor) -> np.ndarray:
+def _sampson_errors(
+    rotation: torch.Tensor, translation: torch.Tensor, n1: torch.Tensor, n2: torch.Tensor
+) -> np.ndarray:
     """(P,) absolute Sampson distances of normalised correspondences (P, 2) to the pose's epipolar geometry."""
     t = _array(translation)
     direction = t / max(float(np.linalg.norm(t)), 1e-15)

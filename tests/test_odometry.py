@@ -188,7 +188,8 @@ FLOOR_K = torch.tensor([[400.0, 0, 320], [0, 400, 240], [0, 0, 1]], dtype=torch.
 def floor_world(off_floor: int = 12):
     """World points (P, 3) on the floor y = 1.5 and off it, and a +-1 descriptor (P, 256) for each."""
     g = torch.Generator().manual_seed(0)
-    floor = torch.stack([torch.rand(400, generator=g) * 8 - 4, torch.full((400,), 1.5), torch.rand(400, generator=g) * 8 + 2], 1)
+    floor = torch.stack([torch.rand(400, generator=g) * 8 - 4, torch.full((400,), 1.5),
+                         torch.rand(400, generator=g) * 8 + 2], 1)
     off = torch.stack([torch.rand(off_floor, generator=g) * 4 - 2, torch.rand(off_floor, generator=g) * 2 - 1,
                        torch.rand(off_floor, generator=g) * 4 + 4], 1)
     points = torch.cat([floor, off]).double()
@@ -215,7 +216,8 @@ def run_on_floor(seed: int, **conf):
     for center in centers:
         camera = (points - center) @ rotation
         pixels = camera @ FLOOR_K.T
-        pixels = pixels[:, :2] / pixels[:, 2:] + torch.randn(points.shape[0], 2, generator=noise, dtype=torch.float64) * 0.3
+        jitter = torch.randn(points.shape[0], 2, generator=noise, dtype=torch.float64) * 0.3
+        pixels = pixels[:, :2] / pixels[:, 2:] + jitter
         seen = (camera[:, 2] > 0.1) & (pixels >= 0).all(1) & (pixels[:, 0] < 640) & (pixels[:, 1] < 480)
         returned.append(odometry.update(pixels[seen].float(), descriptors[seen]))
     return returned, odometry.trajectory(), (centers - centers[0]) @ rotation
