@@ -393,14 +393,14 @@ class Odometry:
             n1, n2, c["ransac_threshold_px"] / self._focal, self._generator, c["ransac_batch"], c["ransac_rounds"],
             rival_angle_deg=c["rival_angle_deg"],
         )
-        forked, start = track.fork(), track.center
+        splits = c["scale"] == "relative" and len(self._tracks) == 1 and not self._forks
+        # the rival's track starts from this one as it is before the winner moves it
+        forked = track.fork() if splits and rival is not None and rival.score >= c["rival_ratio"] * fit.score else None
+        start = track.center
         if not self._two_view(track, fit, m, n1, n2, keypoints, descriptors):
             return self._hold(track, keypoints, descriptors)
-        splits = c["scale"] == "relative" and len(self._tracks) == 1 and not self._forks
-        if not (splits and rival is not None and rival.score >= c["rival_ratio"] * fit.score):
-            return
         # the polish can carry the rival into the winner's motion: then it is no other reading
-        if self._two_view(forked, rival, m, n1, n2, keypoints, descriptors):
+        if forked is not None and self._two_view(forked, rival, m, n1, n2, keypoints, descriptors):
             cosine = F.cosine_similarity(track.center - start, forked.center - start, dim=0)
             if float(cosine) < math.cos(math.radians(c["rival_angle_deg"])):
                 self._forks.append(forked)
