@@ -59,7 +59,7 @@ def essential_ransac(
     batch: int = 16,
     max_rounds: int = 8,
     confidence: float = 0.999,
-    rival_angle_deg: float = 30.0,
+    rival_angle_deg: Optional[float] = None,
 ) -> tuple[Optional[EssentialFit], Optional[EssentialFit]]:
     """Robust essential matrix from normalised correspondences, and its best rival of another motion.
 
@@ -67,10 +67,11 @@ def essential_ransac(
     MSAC on the Sampson distance; rounds stop once ``confidence`` is reached for the best inlier ratio.
     The winner is polished by a least-squares solve on its inliers (kept only if it scores better).
 
-    The rival is the best-scoring candidate whose translation axis lies more than ``rival_angle_deg``
-    from the winner's. When most points lie on one plane, two motions explain them (the plane's two
-    homography decompositions) and their scores differ by a few percent at most; which one wins the
-    sampling is then chance, and only later views tell them apart.
+    With ``rival_angle_deg``, the rival is the best-scoring candidate whose translation axis lies more
+    than that from the winner's (None: no rival is looked for, and none is returned). When most points
+    lie on one plane, two motions explain them (the plane's two homography decompositions) and their
+    scores differ by a few percent at most; which one wins the sampling is then chance, and only later
+    views tell them apart.
 
     Args:
         n1, n2: (P, 2) normalised image coordinates ``K^-1 [u, v, 1]``, P >= 5.
@@ -78,7 +79,8 @@ def essential_ransac(
         generator: random source, for determinism.
 
     Returns:
-        The fit and the rival; the fit is None when no candidate is finite, the rival when none is that far.
+        The fit and the rival; the fit is None when no candidate is finite, the rival when none is that
+        far or none was asked for.
     """
     num = n1.shape[0]
     p1, p2 = n1.double()[None], n2.double()[None]
@@ -101,6 +103,8 @@ def essential_ransac(
     if best is None:
         return None, None
     best = _polished(best, p1, p2, threshold)
+    if rival_angle_deg is None:
+        return best, None
     axis, cosine = translation_axes(best.matrix), math.cos(math.radians(rival_angle_deg))
 
     def far(candidates: torch.Tensor) -> torch.Tensor:

@@ -389,13 +389,14 @@ class Odometry:
         """
         c = self.conf
         n1, n2 = m.b1[:, :2] / m.b1[:, 2:], m.b2[:, :2] / m.b2[:, 2:]
+        # only a lone track with depths to compare can split: otherwise no rival is looked for
+        splits = c["scale"] == "relative" and len(self._tracks) == 1 and not self._forks
         fit, rival = essential_ransac(
             n1, n2, c["ransac_threshold_px"] / self._focal, self._generator, c["ransac_batch"], c["ransac_rounds"],
-            rival_angle_deg=c["rival_angle_deg"],
+            rival_angle_deg=c["rival_angle_deg"] if splits else None,
         )
-        splits = c["scale"] == "relative" and len(self._tracks) == 1 and not self._forks
         # the rival's track starts from this one as it is before the winner moves it
-        forked = track.fork() if splits and rival is not None and rival.score >= c["rival_ratio"] * fit.score else None
+        forked = track.fork() if rival is not None and rival.score >= c["rival_ratio"] * fit.score else None
         start = track.center
         if not self._two_view(track, fit, m, n1, n2, keypoints, descriptors):
             return self._hold(track, keypoints, descriptors)

@@ -239,7 +239,7 @@ def test_essential_rival_is_close_on_a_plane_and_far_behind_in_depth():
         points = torch.cat([xy, z[:, None]], 1)
         moved = points + motion
         n1, n2 = points[:, :2] / points[:, 2:], moved[:, :2] / moved[:, 2:]
-        fit, rival = essential_ransac(n1, n2, 0.5 / 400, torch.Generator().manual_seed(0))
+        fit, rival = essential_ransac(n1, n2, 0.5 / 400, torch.Generator().manual_seed(0), rival_angle_deg=30.0)
         assert rival is not None
         axes = [translation_axes(fit.matrix), translation_axes(rival.matrix)]
         off = [min(angle_between_deg(axis, motion), angle_between_deg(-axis, motion)) for axis in axes]
