@@ -44,6 +44,26 @@ def test_pipeline_benchmark_smoke_run(tmp_path, built_detector):
     assert len(list((tmp_path / "cache").glob("walk-*/video.mp4"))) == 1
 
 
+def test_selection_benchmark_smoke_run(tmp_path, built_detector):
+    results = tmp_path / "selection.json"
+    command = [sys.executable, "benchmarks/bench_selection.py", "--smoke", "--cache-dir", str(tmp_path / "cache"),
+               "--json", str(results)]
+    run = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "the authors' rule on the same detections" in run.stdout
+    data = json.loads(results.read_text())
+    assert len(data["frames"]) == 23 and data["frames"][:2] == [0, 4]
+    rows = {(row["size"], row["interval"]): row for row in data["rows"]}
+    assert set(rows) == {(640, 4), (640, 8), (320, 4), (320, 8)}
+    base = rows[640, 4]
+    assert base["keyframes"] == data["base"]["keyframes"] and len(base["keyframes"]) == 8
+    assert base["agreement_pm4"]["matched"] == 8 and base["class_sets_equal_to_base"] == 1.0
+    assert base["coverage"]["jaccard_with_base"] == 1.0
+    assert all(frame % 8 == 0 for frame in rows[320, 8]["keyframes"])
+    assert {"agreement_pm4", "agreement_pm8"} <= set(rows[320, 8])
+    assert data["authors_rule_at_base"]["agreement_pm4"]["of"] == 8
+
+
 def _bench():
     sys.path.insert(0, str(ROOT / "benchmarks"))
     try:

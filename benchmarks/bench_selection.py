@@ -1,0 +1,181 @@
+"""How much Balanced-TopK's keyframes move when the detections change (issue 4's keyframe agreement).
+
+    python benchmarks/bench_selection.py [--sizes 640,480,416,320] [--minutes 2] [--json PATH] [--smoke]
+
+Runs our detector at each input size on every 4th frame of the rendered walk that ``bench_pipeline.py`` times
+(cached, the same render), one pass over the video with one single-threaded session per size. For every size,
+and for the sampling intervals 4 (the paper) and 8 (the fast profile), it selects K = 8 keyframes with our
+Balanced-TopK and matches them with those of the detector at 640 on every 4th frame (the paper's settings, whose
+class sets equal Ultralytics' on every frame in ``bench_pipeline.py``), within +-4 and within +-N source frames.
+It also runs the authors' selection rule (``bench_pipeline.authors_selection``: detections counted twice, not
+classes) on the detections at 640, to show what the rules alone change.
+
+Prints one table and writes the keyframes, class sets and timings to ``--json`` (default
+``benchmarks/results/selection.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from bench_pipeline import LAPS_PER_MINUTE, SMOKE_SECONDS, SMOKE_SIZE, authors_selection, keyframe_agreement
+
+HERE = Path(__file__).resolve().parent
+DEFAULT_JSON = HERE / "results" / "selection.json"
+BASE_SIZE, INTERVALS, KEYFRAMES = 640, (4, 8), 8
+
+
+def render_walk(minutes: float, size: tuple[int, int], cache: Path | None) -> str:
+    """The cached render of the walk ``bench_pipeline.py`` times by default (rendered once if missing)."""
+    from sequences import FPS, Sequence, cache_dir, render
+
+    frames = round(minutes * 60 * FPS)
+    walk = Sequence("walk", "smooth", frames, {"laps": LAPS_PER_MINUTE * minutes})
+    rendered, _ = render(walk, frames, size, root=cache or cache_dir())
+    return str(rendered.video)
+
+
+def detect_all(video: str, sizes: list[int]) -> dict[str, Any]:
+    """Every 4th frame's detected class names (one per detection) at each detector size, and the ms per frame."""
+    from seetrek_torch import SeeTrekConfig
+    from seetrek_torch.detection import Detector
+    from seetrek_torch.video import open_video
+
+    config = SeeTrekConfig()
+    detectors = {size: Detector(config.detector, size=size, confidence=config.confidence, iou=config.iou, threads=1)
+                 for size in sizes}
+    names: dict[int, list[list[str]]] = {size: [] for size in sizes}
+    seconds = dict.fromkeys(sizes, 0.0)
+    frames: list[int] = []
+    with torch.inference_mode(), open_video(video) as source:
+        for indices, chunk in source.iter_sampled(min(INTERVALS), config.chunk_size):
+            frames += indices.tolist()
+            for size, detector in detectors.items():
+                began = time.perf_counter()
+                found = detector.detect(chunk)
+                seconds[size] += time.perf_counter() - began
+                names[size] += [[detector.class_name(c) for c in one.classes.tolist()] for one in found]
+    return {"frames": frames, "names": names, "ms_per_frame": {s: 1000 * seconds[s] / len(frames) for s in sizes}}
+
+
+def balanced(frames: list[int], names: list[list[str]], interval: int) -> list[int]:
+    """Our Balanced-TopK over the frames that are multiples of ``interval``, as source frame numbers."""
+    from seetrek_torch.selection import balanced_topk
+
+    kept = [i for i, frame in enumerate(frames) if frame % interval == 0]
+    chosen = balanced_topk([frozenset(names[i]) for i in kept], KEYFRAMES)
+    return [frames[kept[i]] for i in chosen]
+
+
+def compare(found: dict[str, Any]) -> dict[str, Any]:
+    """Keyframes per size and interval, matched with the paper settings' keyframes."""
+    frames, names = found["frames"], found["names"]
+    sets = {size: [set(n) for n in per_frame] for size, per_frame in names.items()}
+    at = {frame: i for i, frame in enumerate(frames)}
+
+    def classes(size: int, keyframes: list[int]) -> list[list[str]]:
+        return [sorted(sets[size][at[frame]]) for frame in keyframes]
+
+    def covered(keyframes: list[int]) -> set[str]:
+        """The classes the detector at 640 finds in the keyframes: what they show an MLLM."""
+        return set().union(*(sets[BASE_SIZE][at[frame]] for frame in keyframes))
+
+    def coverage(keyframes: list[int]) -> dict[str, Any]:
+        mine, wanted = covered(keyframes), covered(base)
+        return {"classes": sorted(mine), "jaccard_with_base": len(mine & wanted) / max(len(mine | wanted), 1)}
+
+    base = balanced(frames, names[BASE_SIZE], min(INTERVALS))
+    rows = []
+    for size in names:
+        equal = sum(a == b for a, b in zip(sets[size], sets[BASE_SIZE])) / len(frames)
+        for interval in INTERVALS:
+            chosen = balanced(frames, names[size], interval)
+            rows.append({
+                "size": size, "interval": interval, "ms_per_frame": found["ms_per_frame"][size],
+                "class_sets_equal_to_base": equal, "keyframes": chosen, "coverage": coverage(chosen),
+                **{f"agreement_pm{tolerance}": keyframe_agreement(chosen, classes(size, chosen), base,
+                                                                  classes(BASE_SIZE, base), tolerance)
+                   for tolerance in sorted({min(INTERVALS), interval})}})
+    theirs = authors_selection(list(zip(frames, names[BASE_SIZE])), 30.0, frames[-1], KEYFRAMES)
+    authors = {"keyframes": theirs, "coverage": coverage(theirs),
+               "agreement_pm4": keyframe_agreement(theirs, classes(BASE_SIZE, theirs), base,
+                                                   classes(BASE_SIZE, base), min(INTERVALS))}
+    return {"base": {"size": BASE_SIZE, "interval": min(INTERVALS), "keyframes": base}, "rows": rows,
+            "authors_rule_at_base": authors}
+
+
+def table(compared: dict[str, Any]) -> str:
+    base = compared["base"]
+    lines = [f"base: our Balanced-TopK on the detector at {base['size']}, every {base['interval']}th frame: "
+             f"{base['keyframes']}",
+             f"{'size':>5} {'N':>2} {'ms/frame':>8} {'sets = base':>11} {'+-4':>4} {'+-N':>4} {'classes':>7} "
+             f"{'J':>4}  keyframes",
+             "-" * 100]
+    for row in compared["rows"]:
+        within_n = row.get(f"agreement_pm{row['interval']}", row["agreement_pm4"])
+        lines.append(f"{row['size']:>5} {row['interval']:>2} {row['ms_per_frame']:>8.1f} "
+                     f"{row['class_sets_equal_to_base']:>10.0%} {row['agreement_pm4']['matched']:>2}/8 "
+                     f"{within_n['matched']:>2}/8 {len(row['coverage']['classes']):>7} "
+                     f"{row['coverage']['jaccard_with_base']:>4.2f}  {row['keyframes']}")
+    theirs = compared["authors_rule_at_base"]
+    lines += [f"\nthe authors' rule on the same detections at {base['size']}: {theirs['keyframes']} "
+              f"({theirs['agreement_pm4']['matched']}/8 of ours within +-4: the rules alone; "
+              f"{len(theirs['coverage']['classes'])} classes, J {theirs['coverage']['jaccard_with_base']:.2f})",
+              "classes: distinct classes the detector at 640 finds in the 8 keyframes; J: Jaccard index of those "
+              "classes with the base's"]
+    return "\n".join(lines)
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--sizes", default="640,480,416,320", help="detector input sizes, 640 among them")
+    parser.add_argument("--minutes", type=float, default=2.0, help="length of the rendered walk (2)")
+    parser.add_argument("--cache-dir", type=Path, help="where renders are cached (as bench_pipeline.py)")
+    parser.add_argument("--json", type=Path, default=None, help=f"results file (default {DEFAULT_JSON})")
+    parser.add_argument("--smoke", action="store_true",
+                        help=f"CI mode: {SMOKE_SECONDS:g} s at {SMOKE_SIZE[1]}x{SMOKE_SIZE[0]}, sizes 640 and 320")
+    args = parser.parse_args(argv)
+    try:
+        args.sizes = [int(size) for size in args.sizes.split(",")]
+    except ValueError:
+        parser.error(f"--sizes must be comma-separated integers, got {args.sizes!r}")
+    if BASE_SIZE not in args.sizes or any(size < 32 or size % 32 for size in args.sizes):
+        parser.error(f"--sizes must be multiples of 32 and include {BASE_SIZE}, got {args.sizes}")
+    args.size = (480, 640)
+    if args.smoke:
+        args.minutes, args.size, args.sizes = SMOKE_SECONDS / 60, SMOKE_SIZE, [BASE_SIZE, 320]
+    if args.json is None:
+        args.json = (args.cache_dir or Path(os.environ.get("TMPDIR", "/tmp"))) / "selection-smoke.json" \
+            if args.smoke else DEFAULT_JSON
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    torch.set_num_threads(1)
+    video = render_walk(args.minutes, args.size, args.cache_dir)
+    found = detect_all(video, args.sizes)
+    compared = compare(found)
+    print(f"{Path(video).name}: {args.minutes:g} min at {args.size[1]}x{args.size[0]}, {len(found['frames'])} frames "
+          f"sampled (every {min(INTERVALS)}th), K = {KEYFRAMES}, one thread per detector")
+    print(table(compared))
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps({"video": video, "minutes": args.minutes, "size": list(args.size),
+                                     "sizes": args.sizes, **compared,
+                                     "class_sets": {size: [sorted(set(n)) for n in per_frame]
+                                                    for size, per_frame in found["names"].items()},
+                                     "frames": found["frames"]}, indent=1))
+    print(f"wrote {args.json}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
