@@ -359,6 +359,13 @@ def worker(kind: str, spec: dict[str, Any], out: Path) -> int:
 # The parent: video, jobs, runs, summary
 
 
+def walk_sequence(seconds: float):
+    """The rendered walk: ``smooth_path`` at two laps a minute, ``seconds`` long at the renders' frame rate."""
+    from sequences import FPS, Sequence
+
+    return Sequence("walk", "smooth", round(seconds * FPS), {"laps": LAPS_PER_MINUTE * seconds / 60})
+
+
 def prepare_video(args: argparse.Namespace) -> dict[str, Any]:
     """The input video: ``--video``, or the cached render of the walk."""
     if args.video is not None:
@@ -368,10 +375,10 @@ def prepare_video(args: argparse.Namespace) -> dict[str, Any]:
             stream = container.streams.video[0]
             return {"path": str(args.video), "rendered": False, "frames": stream.frames,
                     "fps": float(stream.average_rate or 0), "size": [stream.height, stream.width]}
-    from sequences import FPS, Sequence, render
+    from sequences import FPS, render
 
-    frames = round(args.seconds * FPS)
-    walk = Sequence("walk", "smooth", frames, {"laps": LAPS_PER_MINUTE * args.seconds / 60})
+    walk = walk_sequence(args.seconds)
+    frames = walk.num_frames
     print(f"video: {frames} frames at {args.size[1]}x{args.size[0]} (rendered once, then cached in {args.cache_dir})",
           file=sys.stderr)
     began = time.perf_counter()

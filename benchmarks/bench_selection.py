@@ -26,7 +26,8 @@ from typing import Any
 
 import torch
 
-from bench_pipeline import LAPS_PER_MINUTE, SMOKE_SECONDS, SMOKE_SIZE, authors_selection, keyframe_agreement
+from bench_pipeline import SMOKE_SECONDS, SMOKE_SIZE, authors_selection, keyframe_agreement, walk_sequence
+from sequences import FPS
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_JSON = HERE / "results" / "selection.json"
@@ -35,11 +36,10 @@ BASE_SIZE, INTERVALS, KEYFRAMES = 640, (4, 8), 8
 
 def render_walk(minutes: float, size: tuple[int, int], cache: Path | None) -> str:
     """The cached render of the walk ``bench_pipeline.py`` times by default (rendered once if missing)."""
-    from sequences import FPS, Sequence, cache_dir, render
+    from sequences import cache_dir, render
 
-    frames = round(minutes * 60 * FPS)
-    walk = Sequence("walk", "smooth", frames, {"laps": LAPS_PER_MINUTE * minutes})
-    rendered, _ = render(walk, frames, size, root=cache or cache_dir())
+    walk = walk_sequence(minutes * 60)
+    rendered, _ = render(walk, walk.num_frames, size, root=cache or cache_dir())
     return str(rendered.video)
 
 
@@ -104,7 +104,7 @@ def compare(found: dict[str, Any]) -> dict[str, Any]:
                 **{f"agreement_pm{tolerance}": keyframe_agreement(chosen, classes(size, chosen), base,
                                                                   classes(BASE_SIZE, base), tolerance)
                    for tolerance in sorted({min(INTERVALS), interval})}})
-    theirs = authors_selection(list(zip(frames, names[BASE_SIZE])), 30.0, frames[-1], KEYFRAMES)
+    theirs = authors_selection(list(zip(frames, names[BASE_SIZE])), FPS, frames[-1], KEYFRAMES)
     authors = {"keyframes": theirs, "coverage": coverage(theirs),
                "agreement_pm4": keyframe_agreement(theirs, classes(BASE_SIZE, theirs), base,
                                                    classes(BASE_SIZE, base), min(INTERVALS))}
@@ -172,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
                                      "sizes": args.sizes, **compared,
                                      "class_sets": {size: [sorted(set(n)) for n in per_frame]
                                                     for size, per_frame in found["names"].items()},
-                                     "frames": found["frames"]}, indent=1))
+                                     "frames": found["frames"]}))
     print(f"wrote {args.json}", file=sys.stderr)
     return 0
 
