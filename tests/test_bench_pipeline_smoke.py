@@ -13,15 +13,20 @@ pytest.importorskip("ultralytics")
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_pipeline_benchmark_smoke_run(tmp_path, built_detector):
-    results = tmp_path / "pipeline.json"
-    # the render goes to its own cache dir; SEETREK_CACHE_DIR stays as it is, so the built detector is found
-    command = [sys.executable, "benchmarks/bench_pipeline.py", "--smoke", "--cache-dir", str(tmp_path / "cache"),
+def _smoke_run(script: str, tmp_path: Path, timeout: float) -> tuple[str, dict]:
+    """A benchmark's ``--smoke`` run: its printed table and its JSON. The render goes to its own cache dir;
+    SEETREK_CACHE_DIR stays as it is, so the built detector is found."""
+    results = tmp_path / f"{script}.json"
+    command = [sys.executable, f"benchmarks/{script}.py", "--smoke", "--cache-dir", str(tmp_path / "cache"),
                "--json", str(results)]
-    run = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    run = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
     assert run.returncode == 0, run.stderr[-3000:]
-    assert "reference / ours paper" in run.stdout
-    data = json.loads(results.read_text())
+    return run.stdout, json.loads(results.read_text())
+
+
+def test_pipeline_benchmark_smoke_run(tmp_path, built_detector):
+    printed, data = _smoke_run("bench_pipeline", tmp_path, timeout=900)
+    assert "reference / ours paper" in printed
     assert set(data) >= {"settings", "environment", "video", "results", "floor", "ratios", "agreement", "runs", "total_s"}
     rows = data["results"]
     assert {"reference", "ours paper", "ours fast"} <= set(rows)
@@ -45,13 +50,8 @@ def test_pipeline_benchmark_smoke_run(tmp_path, built_detector):
 
 
 def test_selection_benchmark_smoke_run(tmp_path, built_detector):
-    results = tmp_path / "selection.json"
-    command = [sys.executable, "benchmarks/bench_selection.py", "--smoke", "--cache-dir", str(tmp_path / "cache"),
-               "--json", str(results)]
-    run = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert run.returncode == 0, run.stderr[-3000:]
-    assert "the authors' rule on the same detections" in run.stdout
-    data = json.loads(results.read_text())
+    printed, data = _smoke_run("bench_selection", tmp_path, timeout=300)
+    assert "the authors' rule on the same detections" in printed
     assert len(data["frames"]) == 23 and data["frames"][:2] == [0, 4]
     rows = {(row["size"], row["interval"]): row for row in data["rows"]}
     assert set(rows) == {(640, 4), (640, 8), (320, 4), (320, 8)}
