@@ -81,7 +81,10 @@ def _settings(args: argparse.Namespace) -> dict:
 
 
 def _run(argv: Sequence[str]) -> int:
-    parser = argparse.ArgumentParser(prog="seetrek", description="See&Trek spatial prompts from videos.")
+    parser = argparse.ArgumentParser(
+        prog="seetrek", description="See&Trek spatial prompts from videos.",
+        epilog="other commands: 'seetrek batch MANIFEST --out DIR' analyses a dataset into one record per video; "
+               "'seetrek build-detector' exports the default detector to ONNX once. Each takes --help.")
     parser.add_argument("videos", nargs="+", metavar="VIDEO")
     parser.add_argument("--out", required=True, type=Path, help="output directory (one folder per video)")
     _add_settings(parser)

@@ -309,7 +309,10 @@ def _run_local(todo: list[dict], worker_args: dict, workers: int) -> Iterator[di
                         pool.remove(w)
                         w.stop()
                         if not w.ready:
-                            raise SeeTrekError(f"a worker process died while starting (exit code {w.process.exitcode})")
+                            raise SeeTrekError(
+                                f"a worker process died while starting (exit code {w.process.exitcode}); its "
+                                "error is printed above (workers import the main module afresh, so a script "
+                                "that calls preprocess outside 'if __name__ == \"__main__\":' fails this way)")
                         if w.item is not None:
                             yield _lost(w.item, f"its worker process died (exit code {w.process.exitcode})")
                 elif "setup_error" in message:

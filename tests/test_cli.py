@@ -54,3 +54,11 @@ def test_cli_console_script_fails_on_corrupt_file(built_detector, corrupt_video,
     assert run.returncode != 0
     lines = [line for line in run.stderr.splitlines() if "corrupt.mp4" in line]
     assert lines and "Traceback" not in run.stderr
+
+
+def test_help_names_the_other_commands(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--help"])
+    assert exit_info.value.code == 0
+    printed = " ".join(capsys.readouterr().out.split())
+    assert "seetrek batch MANIFEST --out DIR" in printed and "seetrek build-detector" in printed

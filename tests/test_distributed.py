@@ -1,6 +1,8 @@
 """seetrek_torch.distributed: manifests, the local and Ray engines, records, resuming, the batch CLI."""
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -138,6 +140,15 @@ def test_bad_options_fail_before_any_work(manifest, tmp_path):
         with pytest.raises(ConfigError):
             preprocess(manifest, tmp_path, **options)
     assert not (tmp_path / "records.jsonl").exists()
+
+
+def test_a_script_without_a_main_guard_gets_a_clear_error(built_detector, manifest, tmp_path):
+    script = tmp_path / "unguarded.py"
+    script.write_text("from seetrek_torch.distributed import preprocess\n"
+                      f"preprocess({str(manifest)!r}, {str(tmp_path / 'out')!r}, workers=1, keyframes=4)\n")
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 1
+    assert "a worker process died while starting" in run.stderr and "if __name__ ==" in run.stderr
 
 
 def test_batch_command(built_detector, manifest, tmp_path, capsys):
