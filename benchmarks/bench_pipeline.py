@@ -359,7 +359,7 @@ def worker(kind: str, spec: dict[str, Any], out: Path) -> int:
 # The parent: video, jobs, runs, summary
 
 
-def walk_sequence(seconds: float):
+def walk_sequence(seconds: float) -> "sequences.Sequence":
     """The rendered walk: ``smooth_path`` at two laps a minute, ``seconds`` long at the renders' frame rate."""
     from sequences import FPS, Sequence
 
