@@ -75,60 +75,74 @@ def balanced(frames: list[int], names: list[list[str]], interval: int) -> list[i
     return [frames[kept[i]] for i in chosen]
 
 
+def authors(frames: list[int], names: list[list[str]], interval: int) -> list[int]:
+    """The authors' rule over the frames that are multiples of ``interval`` (``max_frame`` the last frame)."""
+    kept = [(frame, found) for frame, found in zip(frames, names) if frame % interval == 0]
+    return authors_selection(kept, FPS, frames[-1], KEYFRAMES)
+
+
+RULES = {"ours": balanced, "authors": authors}
+AUTHORS_HEADING = "the authors' rule"
+
+
 def compare(found: dict[str, Any]) -> dict[str, Any]:
-    """Keyframes per size and interval, matched with the paper settings' keyframes."""
+    """Keyframes per size and interval under both rules, each matched with its rule's keyframes at the paper
+    settings (the detector at 640 on every 4th frame)."""
     frames, names = found["frames"], found["names"]
     sets = {size: [set(n) for n in per_frame] for size, per_frame in names.items()}
     at = {frame: i for i, frame in enumerate(frames)}
-
-    def classes(size: int, keyframes: list[int]) -> list[list[str]]:
-        return [sorted(sets[size][at[frame]]) for frame in keyframes]
 
     def covered(keyframes: list[int]) -> set[str]:
         """The classes the detector at 640 finds in the keyframes: what they show an MLLM."""
         return set().union(*(sets[BASE_SIZE][at[frame]] for frame in keyframes))
 
-    def coverage(keyframes: list[int]) -> dict[str, Any]:
-        mine, wanted = covered(keyframes), covered(base)
-        return {"classes": sorted(mine), "jaccard_with_base": len(mine & wanted) / max(len(mine | wanted), 1)}
+    def matched(size: int, chosen: list[int], wanted: list[int], interval: int) -> dict[str, Any]:
+        """``chosen`` (at ``size``) against ``wanted`` (at 640): frames within +-4 and +-N, classes shown."""
+        mine, theirs = covered(chosen), covered(wanted)
+        return {"keyframes": chosen, "classes": sorted(mine),
+                "classes_jaccard": len(mine & theirs) / max(len(mine | theirs), 1),
+                **{f"agreement_pm{tolerance}": keyframe_agreement(
+                    chosen, [sorted(sets[size][at[f]]) for f in chosen], wanted,
+                    [sorted(sets[BASE_SIZE][at[f]]) for f in wanted], tolerance)
+                   for tolerance in sorted({min(INTERVALS), interval})}}
 
-    base = balanced(frames, names[BASE_SIZE], min(INTERVALS))
+    base = {rule: select(frames, names[BASE_SIZE], min(INTERVALS)) for rule, select in RULES.items()}
     rows = []
     for size in names:
         equal = sum(a == b for a, b in zip(sets[size], sets[BASE_SIZE])) / len(frames)
         for interval in INTERVALS:
-            chosen = balanced(frames, names[size], interval)
-            rows.append({
-                "size": size, "interval": interval, "ms_per_frame": found["ms_per_frame"][size],
-                "class_sets_equal_to_base": equal, "keyframes": chosen, "coverage": coverage(chosen),
-                **{f"agreement_pm{tolerance}": keyframe_agreement(chosen, classes(size, chosen), base,
-                                                                  classes(BASE_SIZE, base), tolerance)
-                   for tolerance in sorted({min(INTERVALS), interval})}})
-    theirs = authors_selection(list(zip(frames, names[BASE_SIZE])), FPS, frames[-1], KEYFRAMES)
-    authors = {"keyframes": theirs, "coverage": coverage(theirs),
-               "agreement_pm4": keyframe_agreement(theirs, classes(BASE_SIZE, theirs), base,
-                                                   classes(BASE_SIZE, base), min(INTERVALS))}
-    return {"base": {"size": BASE_SIZE, "interval": min(INTERVALS), "keyframes": base}, "rows": rows,
-            "authors_rule_at_base": authors}
+            rows.append({"size": size, "interval": interval, "ms_per_frame": found["ms_per_frame"][size],
+                         "class_sets_equal_to_base": equal,
+                         **{rule: matched(size, select(frames, names[size], interval), base[rule], interval)
+                            for rule, select in RULES.items()}})
+    return {"base": {"size": BASE_SIZE, "interval": min(INTERVALS), **base}, "rows": rows,
+            "authors_against_ours_at_base": matched(BASE_SIZE, base["authors"], base["ours"], min(INTERVALS))}
+
 
 
 def table(compared: dict[str, Any]) -> str:
     base = compared["base"]
-    lines = [f"base: our Balanced-TopK on the detector at {base['size']}, every {base['interval']}th frame: "
-             f"{base['keyframes']}",
-             f"{'size':>5} {'N':>2} {'ms/frame':>8} {'sets = base':>11} {'+-4':>4} {'+-N':>4} {'classes':>7} "
-             f"{'J':>4}  keyframes",
-             "-" * 100]
+    lines = [f"base, the detector at {base['size']} on every {base['interval']}th frame: our Balanced-TopK "
+             f"{base['ours']}, the authors' rule {base['authors']}",
+             "each rule's keyframes matched with its own base's: frames within +-4 and +-N, classes shown",
+             f"{'':27}{'ours':-^32}  {AUTHORS_HEADING:-^24}",
+             f"{'size':>5} {'N':>2} {'ms/frame':>8} {'sets = base':>11}  {'+-4':>4} {'+-N':>4} {'classes':>7} "
+             f"{'J':>4}  {'+-4':>4} {'+-N':>4} {'classes':>7}  our keyframes",
+             "-" * 110]
+
+    def cells(found: dict[str, Any], interval: int) -> str:
+        within_n = found.get(f"agreement_pm{interval}", found["agreement_pm4"])
+        return f"{found['agreement_pm4']['matched']:>2}/8 {within_n['matched']:>2}/8 {len(found['classes']):>7}"
+
     for row in compared["rows"]:
-        within_n = row.get(f"agreement_pm{row['interval']}", row["agreement_pm4"])
+        ours = row["ours"]
         lines.append(f"{row['size']:>5} {row['interval']:>2} {row['ms_per_frame']:>8.1f} "
-                     f"{row['class_sets_equal_to_base']:>10.0%} {row['agreement_pm4']['matched']:>2}/8 "
-                     f"{within_n['matched']:>2}/8 {len(row['coverage']['classes']):>7} "
-                     f"{row['coverage']['jaccard_with_base']:>4.2f}  {row['keyframes']}")
-    theirs = compared["authors_rule_at_base"]
-    lines += [f"\nthe authors' rule on the same detections at {base['size']}: {theirs['keyframes']} "
-              f"({theirs['agreement_pm4']['matched']}/8 of ours within +-4: the rules alone; "
-              f"{len(theirs['coverage']['classes'])} classes, J {theirs['coverage']['jaccard_with_base']:.2f})",
+                     f"{row['class_sets_equal_to_base']:>10.0%}  {cells(ours, row['interval'])} "
+                     f"{ours['classes_jaccard']:>4.2f}  {cells(row['authors'], row['interval'])}  {ours['keyframes']}")
+    across = compared["authors_against_ours_at_base"]
+    lines += [f"\nthe two rules on the same detections at {base['size']}: {across['agreement_pm4']['matched']}/8 "
+              f"within +-4; the authors' keyframes show {len(across['classes'])} classes, ours "
+              f"{len(compared['rows'][0]['ours']['classes'])} (J {across['classes_jaccard']:.2f})",
               "classes: distinct classes the detector at 640 finds in the 8 keyframes; J: Jaccard index of those "
               "classes with the base's"]
     return "\n".join(lines)

@@ -51,17 +51,20 @@ def test_pipeline_benchmark_smoke_run(tmp_path, built_detector):
 
 def test_selection_benchmark_smoke_run(tmp_path, built_detector):
     printed, data = _smoke_run("bench_selection", tmp_path, timeout=300)
-    assert "the authors' rule on the same detections" in printed
+    assert "the two rules on the same detections" in printed
     assert len(data["frames"]) == 23 and data["frames"][:2] == [0, 4]
     rows = {(row["size"], row["interval"]): row for row in data["rows"]}
     assert set(rows) == {(640, 4), (640, 8), (320, 4), (320, 8)}
-    base = rows[640, 4]
-    assert base["keyframes"] == data["base"]["keyframes"] and len(base["keyframes"]) == 8
-    assert base["agreement_pm4"]["matched"] == 8 and base["class_sets_equal_to_base"] == 1.0
-    assert base["coverage"]["jaccard_with_base"] == 1.0
-    assert all(frame % 8 == 0 for frame in rows[320, 8]["keyframes"])
-    assert {"agreement_pm4", "agreement_pm8"} <= set(rows[320, 8])
-    assert data["authors_rule_at_base"]["agreement_pm4"]["of"] == 8
+    for rule in ("ours", "authors"):
+        base = rows[640, 4][rule]
+        assert base["keyframes"] == data["base"][rule] and len(base["keyframes"]) == 8
+        # the authors' rule can pick its richest frame twice: then fewer distinct frames match
+        assert base["agreement_pm4"]["matched"] == base["agreement_pm4"]["reference_distinct"]
+        assert base["classes_jaccard"] == 1.0
+        assert all(frame % 8 == 0 for frame in rows[320, 8][rule]["keyframes"])
+        assert {"agreement_pm4", "agreement_pm8"} <= set(rows[320, 8][rule])
+    assert rows[640, 4]["class_sets_equal_to_base"] == 1.0
+    assert data["authors_against_ours_at_base"]["agreement_pm4"]["of"] == 8
 
 
 def _bench():
