@@ -140,9 +140,11 @@ def table(compared: dict[str, Any]) -> str:
                      f"{row['class_sets_equal_to_base']:>10.0%}  {cells(ours, row['interval'])} "
                      f"{ours['classes_jaccard']:>4.2f}  {cells(row['authors'], row['interval'])}  {ours['keyframes']}")
     across = compared["authors_against_ours_at_base"]
+    at_base = next(row for row in compared["rows"]
+                   if (row["size"], row["interval"]) == (base["size"], base["interval"]))
     lines += [f"\nthe two rules on the same detections at {base['size']}: {across['agreement_pm4']['matched']}/8 "
               f"within +-4; the authors' keyframes show {len(across['classes'])} classes, ours "
-              f"{len(compared['rows'][0]['ours']['classes'])} (J {across['classes_jaccard']:.2f})",
+              f"{len(at_base['ours']['classes'])} (J {across['classes_jaccard']:.2f})",
               "classes: distinct classes the detector at 640 finds in the 8 keyframes; J: Jaccard index of those "
               "classes with the base's"]
     return "\n".join(lines)
