@@ -44,11 +44,15 @@ def _msac(candidates: torch.Tensor, n1: torch.Tensor, n2: torch.Tensor, threshol
     return (1 - (error / threshold**2).clamp(max=1)).sum(dim=1), error
 
 
-def _best_candidate(candidates: torch.Tensor, n1: torch.Tensor, n2: torch.Tensor, threshold: float) -> EssentialFit:
-    """Of essential candidates (C, 3, 3), the one of best MSAC score on all points."""
-    score, error = _msac(candidates, n1, n2, threshold)
+def _best_scored(candidates: torch.Tensor, score: torch.Tensor, error: torch.Tensor, threshold: float) -> EssentialFit:
+    """Of scored essential candidates (C, 3, 3), with their MSAC scores (C,) and errors (C, P), the best."""
     best = int(score.argmax())
     return EssentialFit(candidates[best], error[best] <= threshold**2, float(score[best]))
+
+
+def _best_candidate(candidates: torch.Tensor, n1: torch.Tensor, n2: torch.Tensor, threshold: float) -> EssentialFit:
+    """Of essential candidates (C, 3, 3), the one of best MSAC score on all points."""
+    return _best_scored(candidates, *_msac(candidates, n1, n2, threshold), threshold)
 
 
 def essential_ransac(
@@ -92,8 +96,9 @@ def essential_ransac(
         candidates = candidates[torch.isfinite(candidates).flatten(1).all(dim=1)]
         if candidates.shape[0] == 0:
             continue
-        seen.append(candidates)
-        fit = _best_candidate(candidates, p1, p2, threshold)
+        scored = (candidates, *_msac(candidates, p1, p2, threshold))
+        seen.append(scored)
+        fit = _best_scored(*scored, threshold)
         if best is None or int(fit.inliers.sum()) > int(best.inliers.sum()):
             best = fit
         ratio = float(best.inliers.sum()) / num
@@ -108,12 +113,14 @@ def essential_ransac(
     axis, cosine = translation_axes(best.matrix), math.cos(math.radians(rival_angle_deg))
 
     def far(candidates: torch.Tensor) -> torch.Tensor:
-        return candidates[(translation_axes(candidates) @ axis).abs() < cosine]
+        return (translation_axes(candidates) @ axis).abs() < cosine
 
-    others = far(torch.cat(seen))
-    if others.shape[0] == 0:
+    candidates, score, error = (torch.cat(parts) for parts in zip(*seen))
+    others = far(candidates)
+    if not others.any():
         return best, None
-    return best, _polished(_best_candidate(others, p1, p2, threshold), p1, p2, threshold, far)
+    rival = _best_scored(candidates[others], score[others], error[others], threshold)
+    return best, _polished(rival, p1, p2, threshold, lambda refit: refit[far(refit)])
 
 
 def _polished(fit: EssentialFit, p1: torch.Tensor, p2: torch.Tensor, threshold: float, keep=None) -> EssentialFit:
