@@ -10,6 +10,7 @@ from typing import Any, Optional
 import torch
 import torch.nn.functional as F
 
+from .cpu import matcher_dtype
 from .epipolar import essential_ransac, nearest_rotation, pose_from_essential, rotation_ransac, triangulate_depths
 from .pose_refinement import refine_pnp, refine_pose, sampson_inliers, sampson_score
 
@@ -27,19 +28,22 @@ class StepStatus(enum.IntEnum):
     FIRST = 3  # the first frame defines the world
 
 
-def match_features(desc1: torch.Tensor, desc2: torch.Tensor, ratio: float, max_hamming: float) -> torch.Tensor:
+def match_features(desc1: torch.Tensor, desc2: torch.Tensor, ratio: float, max_hamming: float,
+                   dtype: Optional[torch.dtype] = None) -> torch.Tensor:
     """Mutual nearest neighbours passing Lowe's ratio test both ways and a Hamming bound.
 
-    The matches of Kornia's ``match_smnn`` (tested against it), computed from one bfloat16 product:
-    for +-1 descriptors the dot products are even integers of at most D = 256 in size, exact in bfloat16,
-    and ``|a - b|^2 = 2 D - 2 a.b``. Kornia's matcher sorts full distance rows with ``topk`` and costs
-    ~15 ms for 700 x 700 descriptors here; max passes over the product in int16, with the best entries
-    masked in place for the second best, cost ~1.5 ms (~1.9 in float32).
+    The matches of Kornia's ``match_smnn`` (tested against it), computed from one matrix product: for
+    +-1 descriptors the dot products are even integers of at most D = 256 in size, exact in bfloat16 and
+    float32 alike, and ``|a - b|^2 = 2 D - 2 a.b``. Kornia's matcher sorts full distance rows with
+    ``topk`` and costs ~15 ms for 700 x 700 descriptors; max passes over the product in int16, with the
+    best entries masked in place for the second best, cost ~1.5 ms where bfloat16 is native and ~1.9 in
+    float32 (:func:`seetrek_torch.cpu.matcher_dtype` picks per CPU).
 
     Args:
         desc1: (N1, D) +-1 descriptors; desc2: (N2, D).
         ratio: maximum ratio of the nearest to the second-nearest L2 distance, in both directions.
         max_hamming: maximum Hamming distance as a fraction of D.
+        dtype: dtype of the product; None: this CPU's choice. The matches do not depend on it.
 
     Returns:
         (P, 2) long index pairs into desc1 and desc2.
@@ -47,13 +51,14 @@ def match_features(desc1: torch.Tensor, desc2: torch.Tensor, ratio: float, max_h
     if desc1.shape[0] < 2 or desc2.shape[0] < 2:
         return torch.zeros(0, 2, dtype=torch.long)
     dim = desc1.shape[1]
+    dtype = dtype or matcher_dtype()
     # oneDNN compiles and caches a bfloat16 kernel per matrix shape (~1 MB each, 1 GB over a video whose
     # keypoint counts vary); padding to a multiple of 128 rows keeps the shapes few, and padding rows
     # do not change the other entries of the product
     n1, n2 = desc1.shape[0], desc2.shape[0]
     size = -(-max(n1, n2) // 128) * 128
-    padded1 = F.pad(desc1.bfloat16(), (0, 0, 0, size - n1))
-    padded2 = F.pad(desc2.bfloat16(), (0, 0, 0, size - n2))
+    padded1 = F.pad(desc1.to(dtype), (0, 0, 0, size - n1))
+    padded2 = F.pad(desc2.to(dtype), (0, 0, 0, size - n2))
     # int16 holds the products exactly, and its reductions take half to two thirds of float32's time
     similarity = (padded1 @ padded2.T)[:n1, :n2].to(torch.int16)
     rows, cols = torch.arange(desc1.shape[0]), torch.arange(desc2.shape[0])

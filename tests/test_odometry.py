@@ -116,6 +116,36 @@ def test_rendered_hand_held_sequence(features):
     assert direction.median() < 5.0, direction
 
 
+def test_matcher_dtypes_give_the_same_poses(features, monkeypatch):
+    """The per-CPU choice of the descriptor product's dtype changes time only: same statuses, same poses."""
+    import seetrek_torch.odometry as odometry
+
+    rotations, centers = synthetic.smooth_path(900)
+    rotations, centers = rotations[:96:4], centers[:96:4]
+    runs = []
+    for dtype in (torch.bfloat16, torch.float32):
+        monkeypatch.setattr(odometry, "matcher_dtype", lambda dtype=dtype: dtype)
+        runs.append(run_odometry(features, rotations, centers))
+    (r1, c1, s1), (r2, c2, s2) = runs
+    assert s1 == s2 and torch.equal(r1, r2) and torch.equal(c1, c2)
+
+
+def test_kernel_choice_follows_the_cpu_and_the_switch(monkeypatch):
+    from seetrek_torch import cpu
+    from seetrek_torch.errors import ConfigError
+
+    info = cpu.cpu_info()
+    native = "amx_bf16" in info.flags or "avx512_bf16" in info.flags
+    assert cpu.matcher_dtype() == (torch.bfloat16 if native else torch.float32)
+    assert info.cores >= 1 and info.model
+    monkeypatch.setenv(cpu.KERNELS_ENV, "avx2")
+    assert cpu.matcher_dtype() == torch.float32
+    assert cpu.kernel_choices()["mode"] == "avx2"
+    monkeypatch.setenv(cpu.KERNELS_ENV, "avx9")
+    with pytest.raises(ConfigError, match="SEETREK_CPU_KERNELS"):
+        cpu.matcher_dtype()
+
+
 def test_rendered_pair_sideways_and_forward(features):
     base_r, base_c = synthetic.static_path(1, yaw_degrees=40.0, pitch_degrees=15.0)  # a corner: not one plane
     for offset in ([0.15, 0.0, 0.0], [0.0, 0.0, 0.2], [0.1, -0.05, 0.1]):
@@ -162,7 +192,8 @@ def test_blank_frames_hold_the_pose_and_recover(features):
     assert all(torch.isfinite(o[1]).all() for o in out)
 
 
-def test_matcher_equals_kornias_smnn_on_binary_descriptors():
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32])  # every CPU's product, emulated or not
+def test_matcher_equals_kornias_smnn_on_binary_descriptors(dtype):
     from kornia.feature import match_smnn
 
     g = torch.Generator().manual_seed(3)
@@ -171,12 +202,12 @@ def test_matcher_equals_kornias_smnn_on_binary_descriptors():
     b = a[order].clone()
     flips = torch.rand(400, 256, generator=g) < torch.linspace(0.0, 0.45, 400)[:, None]
     b[flips] *= -1  # from exact copies to near noise: some pass the ratio test, some not
-    ours = match_features(a, b, 0.9, 1.0)
+    ours = match_features(a, b, 0.9, 1.0, dtype=dtype)
     _, theirs = match_smnn(a, b, 0.9)
     assert 50 < len(ours) < 400
     assert torch.equal(ours, theirs)
     # the Hamming bound drops the noisy half
-    bounded = match_features(a, b, 0.9, 0.1)
+    bounded = match_features(a, b, 0.9, 0.1, dtype=dtype)
     assert len(bounded) < len(ours) and bool((order[bounded[:, 1]] == bounded[:, 0]).all())
 
 
