@@ -62,3 +62,25 @@ def test_help_names_the_other_commands(capsys):
     assert exit_info.value.code == 0
     printed = " ".join(capsys.readouterr().out.split())
     assert "seetrek batch MANIFEST --out DIR" in printed and "seetrek build-detector" in printed
+
+
+def test_a_plain_script_finds_the_detector_that_make_built(walk_video, tmp_path):
+    """README's "Use" as a script, run with the venv's python and no variable set, after make's set-up."""
+    import os
+    from pathlib import Path
+
+    from seetrek_torch.detector_build import default_detector_path
+
+    stamp = Path(__file__).resolve().parents[1] / ".venv" / ".detector"
+    if "SEETREK_CACHE_DIR" in os.environ or not stamp.is_file():
+        pytest.skip("not run by make's set-up (SEETREK_CACHE_DIR is set, or make has not built the detector)")
+    # make built it (the file is older than make's stamp), in the place a plain script looks
+    assert default_detector_path().stat().st_mtime <= stamp.stat().st_mtime
+    script = tmp_path / "use.py"
+    script.write_text("import sys\nfrom seetrek_torch import SeeTrek\n"
+                      "result = SeeTrek(keyframes=2)(sys.argv[1], question='Where?')\n"
+                      "print(tuple(result.keyframes.shape))\n")
+    run = subprocess.run([str(stamp.parent / "bin" / "python"), str(script), str(walk_video)], capture_output=True,
+                         text=True, cwd=tmp_path, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == "(2, 3, 240, 320)"
