@@ -8,9 +8,9 @@ Run from the repository root with the venv's python (needs the ``ray`` extra)::
 The videos are 3-second segments of a hand-held walk through the rendered room, rendered once and cached
 outside the repository (``$SEETREK_CACHE_DIR/bench``). Each run is a fresh process, as a user's run would be:
 its wall time includes starting the workers (importing torch, opening the onnxruntime session) and, for Ray,
-``ray.init`` (reported apart). ``worker_s_per_video`` is the workers' own time per video, without start-up. With
-``--repeat N`` each configuration runs N times and the fastest run is kept; numbers on a shared machine are
-indicative.
+``ray.init`` (reported apart; Ray is started by ``start_local_ray``, every address on loopback).
+``worker_s_per_video`` is the workers' own time per video, without start-up. With ``--repeat N`` each
+configuration runs N times and the fastest run is kept; numbers on a shared machine are indicative.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from pathlib import Path
 import torch
 
 from seetrek_torch import synthetic
-from seetrek_torch.distributed import preprocess, read_records
+from seetrek_torch.distributed import preprocess, read_records, start_local_ray
 from seetrek_torch.intrinsics import default_intrinsics
 from sequences import cache_dir
 
@@ -61,10 +61,8 @@ def run_once(engine: str, workers: int, videos: list[str]) -> dict:
     """One run in this process: wall seconds of preprocess (and of ray.init), worker seconds per video."""
     ray_init = 0.0
     if engine == "ray":
-        import ray
-
         start = time.perf_counter()
-        ray.init(num_cpus=len(os.sched_getaffinity(0)), include_dashboard=False, logging_level="WARNING")
+        start_local_ray(num_cpus=len(os.sched_getaffinity(0)))
         ray_init = time.perf_counter() - start
     with tempfile.TemporaryDirectory() as out:
         summary = preprocess(videos, out, engine=engine, workers=workers)

@@ -7,6 +7,7 @@ import json
 import multiprocessing
 import os
 import re
+import sys
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
@@ -27,9 +28,13 @@ from .selection import valid_mask
 from .video import DECODE_TIMEOUT_ENV, decode_timeout, stalled_decoders
 from .pipeline import available_cores
 
-__all__ = ["preprocess", "read_manifest", "read_records", "BatchSummary", "ENGINES", "FORMATS"]
+__all__ = ["preprocess", "read_manifest", "read_records", "start_local_ray", "BatchSummary", "ENGINES", "FORMATS"]
 
 ENGINES = ("local", "ray")
+_RAY_LOOPBACK = "127.0.0.1"
+# "0": Ray takes loopback as this node's address; on (Linux's default) it takes the machine's network address and
+# rewrites a loopback node address it is given into that one. Ray reads it once, when ray is first imported.
+_RAY_CLUSTER_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 _ITEM_KEYS = ("video", "id", "intrinsics", "bounds")
 
 
@@ -340,17 +345,50 @@ class _RayWorker:
         return {"record": np.array(records, dtype=object)}
 
 
-def _run_ray(todo: list[dict], worker_args: dict, workers: int, address: Optional[str]) -> Iterator[dict]:
-    """Records of ``todo`` from Ray Data ``map_batches`` over an actor pool of ``workers`` actors."""
+def _import_ray():
     try:
         import ray
         import ray.data
     except ImportError as error:
         raise MissingDependencyError(f"engine='ray' needs Ray Data: pip install 'seetrek_torch[ray]' ({error})") \
             from error
-    started = not ray.is_initialized()
-    if started:
-        ray.init(address=address, include_dashboard=False, logging_level="WARNING")
+    return ray
+
+
+def start_local_ray(**options: Any) -> None:
+    """Start a Ray instance of this process's own on this machine, with every address on loopback (127.0.0.1).
+
+    What ``preprocess(engine="ray")`` starts when no cluster is named (no ``ray_address``, no ``$RAY_ADDRESS``);
+    the tests and benchmarks start theirs with it too. Ray would otherwise listen on the machine's network
+    address, even when given ``_node_ip_address="127.0.0.1"`` (it rewrites loopback to that address), unless
+    ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, which Ray reads once, when ``ray`` is first imported. So this sets
+    the variable in ``os.environ`` when Ray is not imported yet: Ray's own processes inherit it, and so does the
+    rest of this process, which therefore should not join a multi-node cluster as a driver afterwards. If Ray was
+    imported before without it, Ray starts on the machine's address and a warning says so.
+
+    Args:
+        options: for ``ray.init``, e.g. ``num_cpus=2``.
+    """
+    if "ray" not in sys.modules:
+        os.environ[_RAY_CLUSTER_ENV] = "0"
+    ray = _import_ray()
+    ray.init(**{"include_dashboard": False, "logging_level": "WARNING", **options},
+             address="local", _node_ip_address=_RAY_LOOPBACK)
+    node = ray.util.get_node_ip_address()
+    if node != _RAY_LOOPBACK:
+        warnings.warn(f"Ray was imported before {_RAY_CLUSTER_ENV}=0 was set: the local Ray listens on {node}, not "
+                      f"{_RAY_LOOPBACK}; set the variable before importing ray", stacklevel=2)
+
+
+def _run_ray(todo: list[dict], worker_args: dict, workers: int, address: Optional[str]) -> Iterator[dict]:
+    """Records of ``todo`` from Ray Data ``map_batches`` over an actor pool of ``workers`` actors."""
+    # before Ray is imported no session can exist, and a local start has to import Ray itself (start_local_ray)
+    started = "ray" not in sys.modules or not _import_ray().is_initialized()
+    if started and address is None and not os.environ.get("RAY_ADDRESS"):
+        start_local_ray()
+    elif started:
+        _import_ray().init(address=address, include_dashboard=False, logging_level="WARNING")
+    ray = _import_ray()
     context = ray.data.DataContext.get_current()
     saved = context.max_errored_blocks, context.enable_progress_bars
     # an item whose actor died three times is given up (and recorded as lost), not the whole run
@@ -400,8 +438,9 @@ def preprocess(
         manifest: see :func:`read_manifest`.
         out_dir: ``records.jsonl`` or ``records/*.parquet``, ``images/`` and ``summary.json`` go here.
         engine: ``"local"`` (worker processes on this machine) or ``"ray"`` (Ray Data ``map_batches`` over an
-            actor pool; connects to ``ray_address``, else to ``$RAY_ADDRESS`` or a running local cluster, else
-            starts one; a Ray session the caller opened is used as it is).
+            actor pool; connects to ``ray_address`` (``"auto"``: the cluster running on this machine), else to
+            ``$RAY_ADDRESS``, else starts a Ray of its own on loopback (:func:`start_local_ray`) for the run; a
+            Ray session the caller opened is used as it is).
         workers: worker processes or actors, each with its own SeeTrek and onnxruntime session.
         threads: torch and onnxruntime threads per worker; None divides the cores (local) or the cluster's
             CPUs (Ray) among the workers.

@@ -1,11 +1,19 @@
 """Shared fixtures: the built detector and short rendered videos written to real files."""
 
+import os
 from pathlib import Path
 
 import pytest
 import torch
 
 from seetrek_torch.detector_build import build_detector
+
+# Tests may talk to loopback only. Ray reads this variable once, when ray is first imported, and pytest imports
+# this file before any test module (and whatever those import): set here, Ray takes 127.0.0.1 as this node's
+# address whichever import of it comes first, and the subprocesses the tests start inherit it.
+# seetrek_torch.distributed.start_local_ray, which the Ray tests start Ray with, sets it too, but only while Ray
+# is not imported yet.
+os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "examples" / "data" / "room.mp4"

@@ -1,6 +1,8 @@
 """seetrek_torch.distributed: manifests, the local and Ray engines, records, resuming, the batch CLI."""
 
+import ipaddress
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -10,7 +12,7 @@ import torch
 
 from seetrek_torch import ConfigError, InputError, SeeTrek, VideoAnalysis
 from seetrek_torch.cli import main
-from seetrek_torch.distributed import preprocess, read_manifest, read_records
+from seetrek_torch.distributed import preprocess, read_manifest, read_records, start_local_ray
 from seetrek_torch.synthetic import write_video
 
 INTRINSICS = [140.0, 140.0, 80.0, 60.0]
@@ -51,9 +53,71 @@ def local_run(built_detector, manifest, tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def ray_session():
     ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
+    start_local_ray(num_cpus=2)
     yield ray
     ray.shutdown()
+
+
+def ray_addresses(ray) -> dict[str, set[str]]:
+    """Every address the running Ray reports for itself (the driver's and a worker's view), and the addresses of
+    every socket this process and its descendants (GCS, raylet, agents, workers) hold, IPv4-mapped ones unmapped."""
+    import psutil
+
+    @ray.remote
+    def worker_view() -> list[str]:
+        return [ray.util.get_node_ip_address(), ray._private.services.get_node_ip_address()]
+
+    found = {"nodes": {node["NodeManagerAddress"] for node in ray.nodes()},
+             "node_ip": {ray.util.get_node_ip_address(), ray._private.services.get_node_ip_address()},
+             "gcs": {ray.get_runtime_context().gcs_address.rsplit(":", 1)[0]},
+             "worker": set(ray.get(worker_view.remote())), "sockets": set()}
+    me = psutil.Process()
+    for process in (me, *me.children(recursive=True)):
+        try:
+            connections = process.net_connections(kind="inet")
+        except psutil.NoSuchProcess:
+            continue
+        for connection in connections:
+            for end in (connection.laddr, connection.raddr):
+                if end:
+                    ip = ipaddress.ip_address(end.ip)
+                    found["sockets"].add(str(getattr(ip, "ipv4_mapped", None) or ip))
+    return found
+
+
+def test_ray_runs_on_loopback_only(ray_session):
+    found = ray_addresses(ray_session)
+    assert all(found.values()), found
+    assert {name: addresses - {"127.0.0.1"} for name, addresses in found.items()} == dict.fromkeys(found, set()), found
+
+
+def test_the_ray_engine_starts_ray_on_loopback_itself(built_detector, corrupt_video, tmp_path):
+    """preprocess(engine="ray") with no session and no address starts its own Ray, on loopback, in a process
+    without the variable conftest sets: the engine sets it itself."""
+    script = tmp_path / "engine.py"
+    script.write_text(f"""
+import json
+from seetrek_torch import distributed
+
+seen = {{}}
+start = distributed.start_local_ray
+
+def observed(**options):
+    start(**options)
+    import ray
+    seen["nodes"] = sorted(node["NodeManagerAddress"] for node in ray.nodes())
+    seen["gcs"] = ray.get_runtime_context().gcs_address.rsplit(":", 1)[0]
+
+distributed.start_local_ray = observed
+if __name__ == "__main__":
+    summary = distributed.preprocess([{str(corrupt_video)!r}], {str(tmp_path / "out")!r}, engine="ray", keyframes=4)
+    print(json.dumps({{**seen, "failed": len(summary.failed)}}))
+""")
+    env = {key: value for key, value in os.environ.items()
+           if key not in ("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "RAY_ADDRESS")}
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300, env=env)
+    assert run.returncode == 0, run.stderr
+    assert json.loads(run.stdout.splitlines()[-1]) == {"nodes": ["127.0.0.1"], "gcs": "127.0.0.1", "failed": 1}
 
 
 def test_records_hold_lossless_analyses_and_images(local_run, manifest, corrupt_video):
