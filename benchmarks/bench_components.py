@@ -2,7 +2,9 @@
 
     python benchmarks/bench_components.py [--threads 1] [--repeats 7]
 
-Prints median milliseconds per call. Inputs are frames of the embedded sample video.
+Prints median milliseconds per call, and the CPU with the kernels chosen for it. Inputs are frames of the
+embedded sample video. Matching is timed with both descriptor-product dtypes; the library uses the one
+``seetrek_torch.cpu.matcher_dtype`` picks for this CPU.
 """
 
 from __future__ import annotations
@@ -12,8 +14,11 @@ import statistics
 import time
 from pathlib import Path
 
+import json
+
 import torch
 
+from seetrek_torch.cpu import machine_record
 from seetrek_torch.grey import grey_frames
 from seetrek_torch.colors import trajectory_colors
 from seetrek_torch.drawing import draw_markers
@@ -51,9 +56,11 @@ def main() -> None:
             grey = grey_frames(frames, size)
             batch = median_ms(lambda: features(grey), args.repeats) / len(frames)
             found = features(grey)
-            match = median_ms(lambda: match_features(found["descriptors"][0], found["descriptors"][1], 0.95, 0.25), args.repeats)
-        rows.append((f"features {size[1]}x{size[0]}, {keypoints} kp (per frame, batch 8)", batch))
-        rows.append((f"matching {keypoints} x {keypoints}", match))
+            for dtype in (torch.float32, torch.bfloat16):
+                match = median_ms(lambda: match_features(found["descriptors"][0], found["descriptors"][1], 0.95, 0.25,
+                                                         dtype=dtype), args.repeats)
+                rows.append((f"matching {keypoints} x {keypoints}, {str(dtype).removeprefix('torch.')}", match))
+        rows.insert(-2, (f"features {size[1]}x{size[0]}, {keypoints} kp (per frame, batch 8)", batch))
     positions = torch.cumsum(torch.randn(900, 3, generator=torch.Generator().manual_seed(0)) * 0.05, 0)
     chosen = torch.linspace(0, 899, 8).long()
     numbers = list(range(0, 3600, 4))
@@ -61,6 +68,7 @@ def main() -> None:
     rows.append(("BEV + 3D plots, 900 points, 640x480", median_ms(
         lambda: (render_bev(positions, numbers, chosen, (480, 640)), render_trajectory_3d(positions, numbers, chosen, (480, 640))),
         args.repeats)))
+    print(f"machine: {json.dumps(machine_record())}")
     print(f"torch threads: {torch.get_num_threads()}")
     for name, ms in rows:
         print(f"{name:55s} {ms:8.2f} ms")

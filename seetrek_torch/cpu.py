@@ -23,7 +23,7 @@ import torch
 
 from .errors import ConfigError
 
-__all__ = ["KERNELS_ENV", "VECTOR_FLAGS", "CpuInfo", "cpu_info", "kernel_mode", "matcher_dtype", "kernel_choices"]
+__all__ = ["KERNELS_ENV", "VECTOR_FLAGS", "CpuInfo", "cpu_info", "kernel_mode", "matcher_dtype", "kernel_choices", "machine_record"]
 
 KERNELS_ENV = "SEETREK_CPU_KERNELS"
 _KERNEL_MODES = ("auto", "avx2")
@@ -90,3 +90,8 @@ def kernel_choices() -> dict:
     """What was chosen for this CPU, for benchmark records: the mode and each kernel's choice."""
     return {"mode": kernel_mode(), "matcher_dtype": str(matcher_dtype()).removeprefix("torch."),
             "torch_cpu_capability": torch.backends.cpu.get_cpu_capability()}
+
+
+def machine_record() -> dict:
+    """The CPU and the kernels chosen for it, as every benchmark result records them."""
+    return {"cpu": cpu_info().to_dict(), "kernels": kernel_choices()}
