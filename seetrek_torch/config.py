@@ -47,7 +47,8 @@ class SeeTrekConfig:
         feature_thread: extract the odometry keypoints in a thread of their own, one chunk ahead of
             the pose tracking. Worth it when detection leaves a core idle (the fast profile); at the
             paper's settings the detector keeps both cores busy and the extra thread only contends.
-        intrinsics: camera matrix as a 3x3 nested list or ``(fx, fy, cx, cy)`` at source resolution;
+        intrinsics: camera matrix as a 3x3 nested list or ``(fx, fy, cx, cy)`` at source resolution, of
+            the frames as shown (after the display rotation and the sample aspect ratio's stretch);
             ``None`` assumes ``fov_degrees`` of horizontal field of view.
         fov_degrees: assumed horizontal field of view when ``intrinsics`` is None. 60 degrees is
             typical of the phone and RGB-D cameras behind ScanNet and ARKitScenes.

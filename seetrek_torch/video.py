@@ -12,6 +12,16 @@ each frame's grey from FFmpeg's luma plane, scaled in C, instead of from its RGB
 ``reader="decord"`` (the reader of MLLM tooling) trusts the container's frame count and loops forever in
 native code on a frame past the real end (dmlc/decord#373) until a scan has measured the count.
 
+Frames of files come out as players show them, once, at decoding (:mod:`~seetrek_torch.orientation`): the
+display matrix's quarter turns and mirrors (a phone video stored 384x288 and shown upright comes out 288
+wide and 384 tall), and the sample aspect ratio, stretched to square pixels (4:3 pixels stored 288x288 come
+out 384x288). Everything downstream sees the shown frames: :class:`VideoInfo`'s size, the RGB of scans and
+reads, and the grey of scans for odometry (stretched from the stored luma in FFmpeg's one resampling to
+the unturned grey size, then turned like the RGB). Turns are tensor transposes and flips, not resampling;
+frames of files shown as stored take the same path as ever. decord gets such files wrong, so
+``reader="decord"`` reads them with PyAV (a file decord reads right costs one PyAV frame decode more to
+open). Tensors are taken as shown.
+
 Every open, scan and read of a file runs on a watched thread: a decoder that produces no frame (and a demuxer
 no packet) for :func:`decode_timeout` seconds, a stalled network mount or a decoder stuck in a loop, is
 abandoned with a VideoReadError instead of hanging a DataLoader worker or a batch run.
@@ -39,6 +49,7 @@ from torch import Tensor
 
 from .errors import InputError, VideoReadError
 from .grey import grey_frames
+from .orientation import Display, display_of
 
 __all__ = ["VideoInfo", "VideoSource", "open_video", "READERS", "decode_timeout", "stalled_decoders",
            "DECODE_TIMEOUT_ENV"]
@@ -57,8 +68,8 @@ class VideoInfo:
     Attributes:
         fps: frames per second (30 for a tensor unless given).
         num_frames: frame count; the container's claim until a full scan, the decoded count after it.
-        height: frame height in pixels.
-        width: frame width in pixels.
+        height: frame height in pixels, as shown (after the display matrix and sample aspect ratio).
+        width: frame width in pixels, as shown.
         name: file name, or ``"tensor"``.
     """
 
@@ -233,7 +244,8 @@ def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: flo
     Args:
         video: a path, or a uint8 ``(T, 3, H, W)`` RGB tensor.
         reader: ``"auto"`` or ``"pyav"`` (PyAV scans and reads), or ``"decord"`` (which trusts the
-            container's frame count until a scan has measured it); ignored for a tensor.
+            container's frame count until a scan has measured it; PyAV reads files whose frames are not
+            shown as stored, which decord turns wrongly); ignored for a tensor.
         fps: frame rate of a tensor (files carry their own).
         decoder_threads: FFmpeg threads of PyAV's decoder; None lets FFmpeg choose (one per core).
 
@@ -257,8 +269,24 @@ def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: flo
     if os.path.getsize(path) == 0:
         raise VideoReadError(f"{path}: the file is empty (0 bytes)")
     if reader == "decord":
-        return _first(_watched(lambda: iter((_DecordVideo(path),)), path))
+        return _first(_watched(lambda: iter((_decord_unless_turned(path, decoder_threads),)), path))
     return _first(_watched(lambda: iter((_PyAVVideo(path, decoder_threads),)), path))
+
+
+def _decord_unless_turned(path: str, threads: int | None) -> VideoSource:
+    """decord's reader, or PyAV's for a file not shown as stored, which decord gets wrong (0.6): it ignores
+    the sample aspect ratio and mirrors (a left-right mirror comes out turned by a half turn instead), and
+    gives frames of a quarter turn four channels of scrambled pixels. Asking PyAV costs opening the file and
+    decoding one frame (~20 ms at 640x480)."""
+    try:
+        with av.open(path) as container:
+            stream = container.streams.video[0]
+            stream.thread_count = 1
+            first = next(container.decode(stream), None)
+            display = display_of(first, stream, path) if first is not None else Display()
+    except (av.FFmpegError, UnicodeDecodeError, IndexError):  # decord reports what it makes of the file
+        display = Display()
+    return _DecordVideo(path) if display.is_plain else _PyAVVideo(path, threads)
 
 
 class _TensorVideo(VideoSource):
@@ -315,11 +343,17 @@ class _PyAVVideo(VideoSource):
             if first is None:
                 raise VideoReadError(f"{path}: no video frame could be decoded")
             count = stream.frames or _count_from_duration(container, stream, float(rate))
+            display = display_of(first, stream, path)
+        # Frames are converted at their stretched size, then turned by _display (None: shown as stored).
+        self._stored_size = (first.height, first.width)
+        self._stretched_size = display.stretched_size(first.height, first.width)
+        self._display = None if display.is_plain else display
         # frames of the stream's own format, size and colour tags convert straight to planes when that is exact
         self._planar_kind = _colour_kind(first) if _planar_conversion_is_exact(first) else None
         self._grey_faithful: dict[tuple, bool] = {}  # by format, colour tags and grey size, see _grey
         name = os.path.basename(path)
-        super().__init__(VideoInfo(float(rate), count or self._demux_count(), first.height, first.width, name))
+        height, width = display.shown_size(*self._stored_size)
+        super().__init__(VideoInfo(float(rate), count or self._demux_count(), height, width, name))
 
     def _open(self, one_thread: bool = False) -> av.container.InputContainer:
         """Open the file with threaded decoding of its first video stream (one FFmpeg thread if ``one_thread``)."""
@@ -365,22 +399,29 @@ class _PyAVVideo(VideoSource):
             yield from packet.decode()
 
     def _rgb(self, frame: av.VideoFrame, reformatter: VideoReformatter) -> Tensor:
-        """uint8 ``(3, H, W)``; a frame of another size (a mid-stream resolution change) is rescaled."""
-        height, width = self._info.height, self._info.width
+        """uint8 ``(3, H, W)`` as shown; a frame of another size (a mid-stream resolution change) is rescaled,
+        an anamorphic one stretched, in FFmpeg's scaler."""
+        height, width = self._stretched_size
         if (frame.height, frame.width) == (height, width) and _colour_kind(frame) == self._planar_kind:
-            return _planar_rgb(frame, reformatter)
-        return _packed_rgb(frame, height, width, reformatter)
+            rgb = _planar_rgb(frame, reformatter)
+        else:
+            rgb = _packed_rgb(frame, height, width, reformatter)
+        return rgb if self._display is None else self._display.turn(rgb)
 
     def _grey(self, frame: av.VideoFrame, rgb: Tensor, size: tuple[int, int] | None,
               reformatter: VideoReformatter) -> Tensor | None:
-        """FFmpeg's grey of ``frame`` at ``size``, float ``(1, h, w)``; None for a frame of another size, or
-        when the first frame of its format and colour tags had a grey unfaithful to its RGB ``rgb``."""
-        if size is None or (frame.height, frame.width) != (self._info.height, self._info.width):
+        """FFmpeg's grey of ``frame`` at ``size``, float ``(1, h, w)`` as shown (stretched from the stored frame
+        in the one resampling, then turned); None for a frame of another size, or when the first frame of its
+        format and colour tags had a grey unfaithful to its RGB ``rgb``."""
+        if size is None or (frame.height, frame.width) != self._stored_size:
             return None
         kind = (*_colour_kind(frame), size)
         if self._grey_faithful.get(kind) is False:
             return None
-        grey = _decoder_grey(frame, size, reformatter)
+        if self._display is None:
+            grey = _decoder_grey(frame, size, reformatter)
+        else:
+            grey = self._display.turn(_decoder_grey(frame, self._display.unturned_size(size), reformatter))
         if kind not in self._grey_faithful:
             self._grey_faithful[kind] = _grey_is_faithful(grey, rgb)
         return grey if self._grey_faithful[kind] else None
