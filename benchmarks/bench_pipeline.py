@@ -18,7 +18,8 @@ methods. Wall times are medians over ``--runs``; imports are outside the timed r
 - ``reference``: the authors' tooling (``tools/multi-proc-video-skip.py`` of their repository): ``cv2.VideoCapture``
   reading every frame, their odometry on every N-th frame (``reference_vo.ReferenceOdometry``, KITTI intrinsics
   as their tool), Ultralytics ``YOLO(yolo26n.pt)`` with its default settings on each frame that got a pose,
-  then their Balanced-TopK (:func:`authors_selection`).
+  then their Balanced-TopK (:func:`authors_selection`, the library's ``selection="authors"`` rule, run and timed
+  in the parent on the job's detections).
 - ``ours paper``: ``SeeTrek()`` (N = 4, K = 8, detector at 640), ``seetrek(video)``: keyframes with markers, both
   plots and the prompt.
 - ``ours fast``: ``SeeTrek(**fast_overrides)``, by default the library's ``PROFILES["fast"]``.
@@ -65,56 +66,25 @@ PER_FRAME = ("detections", "class_sets")  # per-frame results: only for explain_
 
 def authors_selection(counts: list[tuple[int, list[str]]], fps: float, max_frame: int,
                       num_segments: int = 8) -> list[int]:
-    """Their Balanced-TopK (``get_index_with_selection_by_count_diverse`` and its fallback), re-implemented.
+    """Their Balanced-TopK as their tool calls it: the library's ``authors_balanced_topk`` on their detections.
 
     Args:
-        counts: ``(source frame, detected class names, one per detection)`` of every detected frame.
+        counts: ``(source frame, detected class names, one per detection)`` of every detected frame, in order.
         fps: frame rate (their time bounds are unset, so it only scales the open interval).
-        max_frame: frames numbered above it are left out. The function documents it as the video's last
+        max_frame: frames numbered above it are out of range. The function documents it as the video's last
             frame; their call site passes the number of detected frames (see the benchmark's notes).
         num_segments: keyframes wanted (K).
 
     Returns:
-        Sorted source frame numbers. The richest frame (most detections, earliest) comes first; then each of
-        ``K - 1`` equal segments (the last takes the remainder) gives the frame minimising
-        ``(|classes & pool| - 2 * detections, frame)`` and the pool grows. Their pool is the richest frame's own
-        set object, so that frame, met again in its segment, overlaps the whole pool, and it can be chosen twice
-        (then fewer distinct frames come back). With fewer than K frames in range they fall back to K frames
-        evenly spaced over all detected frames.
+        Sorted source frame numbers, the richest frame twice when its segment takes it again; with fewer than K
+        frames in range, K frames evenly spaced over all detected frames.
     """
+    from seetrek_torch.selection import authors_balanced_topk
+
     end = min(round(1e9 * fps), max_frame)
-    valid = sorted((frame, names) for frame, names in counts if 0 <= frame <= end)
-    if len(valid) < num_segments:
-        frames = [frame for frame, _ in counts]
-        return [frames[int(i)] for i in _linspace_floor(len(frames) - 1, num_segments)] if frames else []
-    frames = [frame for frame, _ in valid]
-    detections = [len(names) for _, names in valid]
-    classes = [set(names) for _, names in valid]
-    richest = max(range(len(valid)), key=lambda i: (detections[i], -frames[i]))
-    chosen, pool = [richest], set(classes[richest])
-    remaining = num_segments - 1
-    length = len(valid) // remaining if remaining else len(valid)
-    for segment in range(remaining):
-        stop = (segment + 1) * length if segment < remaining - 1 else len(valid)
-        candidates = range(segment * length, stop)
-        if not candidates:
-            continue
-
-        def score(i: int) -> tuple[int, int]:
-            overlap = len(pool) if i == richest else len(classes[i] & pool)
-            return overlap - 2 * detections[i], frames[i]
-
-        best = min(candidates, key=score)
-        chosen.append(best)
-        pool |= classes[best]
-    return sorted(frames[i] for i in chosen)
-
-
-def _linspace_floor(stop: int, num: int) -> list[int]:
-    """``np.linspace(0, stop, num, dtype=int)`` (truncation) without numpy."""
-    if num == 1:
-        return [0]
-    return [int(stop * i / (num - 1)) for i in range(num)]
+    chosen = authors_balanced_topk([frozenset(names) for _, names in counts], [len(names) for _, names in counts],
+                                   num_segments, [0 <= frame <= end for frame, _ in counts])
+    return [counts[i][0] for i in chosen]
 
 
 def keyframe_agreement(ours: list[int], ours_classes: list[list[str]], ref: list[int], ref_classes: list[list[str]],
@@ -175,7 +145,7 @@ def job_reference(spec: dict[str, Any]) -> dict[str, Any]:
 
     from reference_vo import KITTI_INTRINSICS, ReferenceOdometry
 
-    interval, keyframes, weights = spec["interval"], spec["keyframes"], spec["weights"]
+    interval, weights = spec["interval"], spec["weights"]
     clock = Clock()
     model = clock.timed("setup", lambda: YOLO(weights).to("cpu"))
     capture = cv2.VideoCapture(spec["video"])
@@ -204,14 +174,23 @@ def job_reference(spec: dict[str, Any]) -> dict[str, Any]:
     track = odometry.track
     clock.add("orb_matching", clock.stages.pop("odometry", 0.0) - track.pose_s)
     clock.add("essential_pose", track.pose_s)
-    chosen = clock.timed("selection", authors_selection, counts, fps, frames, keyframes)
-    as_called = authors_selection(counts, fps, len(counts), keyframes)
-    names = dict(counts)
-    return clock.result(frames=frames, sampled=track.sampled, detected=len(counts), error=error,
-                        keyframes=chosen, keyframe_classes=[sorted(set(names[f])) for f in chosen],
-                        keyframes_as_called=as_called,
-                        keyframe_classes_as_called=[sorted(set(names[f])) for f in as_called],
+    # their selection runs in the parent, on these detections (reference_keyframes)
+    return clock.result(frames=frames, sampled=track.sampled, detected=len(counts), error=error, fps=fps,
                         detections=counts)
+
+
+def reference_keyframes(result: dict[str, Any], keyframes: int) -> None:
+    """Their selection on a reference job's detections, timed as the job's ``selection`` stage. It runs here, not
+    in the job: its home is seetrek_torch.selection, and importing seetrek_torch there would add ~2 s and ~40 MB
+    that their tool does not spend."""
+    counts = [(frame, names) for frame, names in result["detections"]]
+    began = time.perf_counter()
+    chosen = authors_selection(counts, result["fps"], result["frames"], keyframes)
+    result["stages"]["selection"] = time.perf_counter() - began
+    as_called = authors_selection(counts, result["fps"], len(counts), keyframes)
+    names = dict(counts)
+    result.update(keyframes=chosen, keyframe_classes=[sorted(set(names[f])) for f in chosen],
+                  keyframes_as_called=as_called, keyframe_classes_as_called=[sorted(set(names[f])) for f in as_called])
 
 
 def job_ours(spec: dict[str, Any]) -> dict[str, Any]:
@@ -423,7 +402,10 @@ def run_job(kind: str, spec: dict[str, Any], env: dict[str, str], folder: Path) 
     done = subprocess.run(command, env=env, capture_output=True, text=True)
     if done.returncode != 0 or not out.exists():
         raise RuntimeError(f"{kind} job failed (exit {done.returncode}):\n{done.stderr[-3000:]}")
-    return json.loads(out.read_text())
+    result = json.loads(out.read_text())
+    if kind == "reference":
+        reference_keyframes(result, spec["keyframes"])
+    return result
 
 
 def summarize(runs: list[dict[str, Any]]) -> dict[str, Any]:

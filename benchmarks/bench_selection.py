@@ -7,8 +7,8 @@ Runs our detector at each input size on every 4th frame of the rendered walk tha
 and for the sampling intervals 4 (the paper) and 8 (the fast profile), it selects K = 8 keyframes with our
 Balanced-TopK and matches them with those of the detector at 640 on every 4th frame (the paper's settings, whose
 class sets equal Ultralytics' on every frame in ``bench_pipeline.py``), within +-4 and within +-N source frames.
-It also runs the authors' selection rule (``bench_pipeline.authors_selection``: detections counted twice, not
-classes) on the detections at 640, to show what the rules alone change.
+It also runs the authors' selection rule (the library's ``selection.authors_balanced_topk``, ``selection="authors"``:
+detections counted twice, not classes) on the detections at 640, to show what the rules alone change.
 
 Prints one table and writes the keyframes, class sets and timings to ``--json`` (default
 ``benchmarks/results/selection.json``).
@@ -26,8 +26,7 @@ from typing import Any
 
 import torch
 
-from bench_pipeline import SMOKE_SECONDS, SMOKE_SIZE, authors_selection, keyframe_agreement, walk_sequence
-from sequences import FPS
+from bench_pipeline import SMOKE_SECONDS, SMOKE_SIZE, keyframe_agreement, walk_sequence
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_JSON = HERE / "results" / "selection.json"
@@ -76,9 +75,13 @@ def balanced(frames: list[int], names: list[list[str]], interval: int) -> list[i
 
 
 def authors(frames: list[int], names: list[list[str]], interval: int) -> list[int]:
-    """The authors' rule over the frames that are multiples of ``interval`` (``max_frame`` the last frame)."""
-    kept = [(frame, found) for frame, found in zip(frames, names) if frame % interval == 0]
-    return authors_selection(kept, FPS, frames[-1], KEYFRAMES)
+    """The authors' rule over the frames that are multiples of ``interval``, as source frame numbers (their
+    richest frame twice when they take it twice)."""
+    from seetrek_torch.selection import authors_balanced_topk
+
+    kept = [i for i, frame in enumerate(frames) if frame % interval == 0]
+    chosen = authors_balanced_topk([frozenset(names[i]) for i in kept], [len(names[i]) for i in kept], KEYFRAMES)
+    return [frames[kept[i]] for i in chosen]
 
 
 RULES = {"ours": balanced, "authors": authors}

@@ -123,12 +123,13 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
     tracker = CameraTracker(config, info.height, info.width, features)
     indices, detections = [], deque()
     class_sets: list[frozenset] = []
+    detection_counts: list[int] = []
     detected: list[bool] = []
     sampled = 0
     timer = {"odometry": 0.0, "features": 0.0, "detector": 0.0, "wait_detector": 0.0, "wait_reader": 0.0}
 
     def collect(pending: tuple) -> None:
-        """Class sets of one chunk: its detected frames' from the future, empty sets for the rest."""
+        """Class sets and detection counts of one chunk: its detected frames' from the future, none for the rest."""
         count, first, future = pending
         found = []
         if future is not None:
@@ -139,7 +140,9 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
         ran = [False] * count
         ran[first::config.detection_stride] = [True] * len(found)
         results = iter(found)
-        class_sets.extend(next(results) if flag else frozenset() for flag in ran)
+        names = [next(results) if flag else [] for flag in ran]
+        class_sets.extend(frozenset(n) for n in names)
+        detection_counts.extend(len(n) for n in names)
         detected.extend(ran)
 
     start = time.perf_counter()
@@ -163,7 +166,7 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
             # the chunk's frames at sampled positions that are multiples of the detection stride
             first = -sampled % config.detection_stride
             picked = frames[first::config.detection_stride]
-            future = detect.submit(_timed, detector.class_sets, picked) if len(picked) else None
+            future = detect.submit(_timed, _detected_names, detector, picked) if len(picked) else None
             detections.append((frames.shape[0], first, future))
             sampled += frames.shape[0]
             began = time.perf_counter()
@@ -192,8 +195,15 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
         size=(int(info.height), int(info.width)),
         intrinsics=tracker.intrinsics,
         detected=torch.tensor(detected, dtype=torch.bool),
+        detection_counts=torch.tensor(detection_counts, dtype=torch.long),
         timings=timer,
     )
+
+
+def _detected_names(detector, frames: torch.Tensor) -> list[list[str]]:
+    """The class name of each detection in each of the ``(B, 3, H, W)`` frames: the class sets, and the
+    detection counts ``selection="authors"`` ranks frames by."""
+    return [[detector.class_name(c) for c in one.classes.tolist()] for one in detector.detect(frames)]
 
 
 def _feature_stage(described, in_thread: bool):

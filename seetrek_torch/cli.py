@@ -68,7 +68,8 @@ def _add_settings(parser: argparse.ArgumentParser) -> None:
                         help=f"sample every N-th frame (paper: {defaults.interval}; the fast profile: "
                              f"{PROFILES['fast'].get('interval', defaults.interval)})")
     parser.add_argument("--keyframes", type=int, default=None, help=f"number of keyframes K ({defaults.keyframes})")
-    parser.add_argument("--selection", choices=SELECTION_METHODS, default=None, help=f"({defaults.selection})")
+    parser.add_argument("--selection", choices=SELECTION_METHODS, default=None,
+                        help=f"({defaults.selection}); 'authors': the rule of the authors' released code, not the paper's")
     parser.add_argument("--intrinsics", type=_intrinsics, default=None, help="fx,fy,cx,cy or a JSON file")
     parser.add_argument("--detector", default=None, help=f"'yolo26n' or a YOLO .onnx path ({defaults.detector})")
     parser.add_argument("--profile", choices=sorted(PROFILES), default="paper",

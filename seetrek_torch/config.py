@@ -10,7 +10,7 @@ from .errors import ConfigError
 
 __all__ = ["SeeTrekConfig", "SELECTION_METHODS", "PROFILES"]
 
-SELECTION_METHODS = ("balanced", "topk", "temporal", "uniform")
+SELECTION_METHODS = ("balanced", "topk", "temporal", "uniform", "authors")
 
 # Named sets of overrides. "paper": the paper's settings (the defaults). "fast": every 8th frame instead
 # of every 4th (for odometry and detection alike), the detector at 320 with one thread, odometry at 400 px
@@ -32,7 +32,8 @@ class SeeTrekConfig:
         interval: sample every ``interval``-th source frame (the paper's N).
         keyframes: number of keyframes to select (the paper's K).
         selection: ``"balanced"`` (Balanced-TopK, eq. 1-2), ``"topk"``, ``"temporal"``
-            (Temporal-TopK) or ``"uniform"``.
+            (Temporal-TopK), ``"uniform"`` or ``"authors"`` (the rule of the authors' released code, not the
+            paper's: ranks frames by detections, not classes; see ``selection.authors_balanced_topk``).
         detector: ``"yolo26n"`` (built by ``seetrek build-detector``) or a path to any YOLO ONNX file.
         detector_size: long side of the detector input in pixels.
         confidence: detection score threshold.

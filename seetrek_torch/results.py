@@ -14,7 +14,7 @@ from .png import decode_png, encode_png
 
 __all__ = ["VideoAnalysis", "SeeTrekResult", "ANALYSIS_VERSION"]
 
-ANALYSIS_VERSION = 2  # 2: the detected mask
+ANALYSIS_VERSION = 3  # 2: the detected mask; 3: detection counts
 
 
 @dataclass
@@ -34,6 +34,8 @@ class VideoAnalysis:
         intrinsics: (3, 3) float64 camera matrix at source resolution.
         detected: (M,) bool, the frames the detector ran on (all unless ``detection_stride`` > 1);
             None means all.
+        detection_counts: (M,) long number of detections (boxes) in each frame, 0 where no detection ran;
+            what ``selection="authors"`` ranks frames by. None: not recorded (an analysis built by hand).
         timings: seconds spent per stage of the analysis pass (informative, not compared).
     """
 
@@ -47,6 +49,7 @@ class VideoAnalysis:
     size: tuple
     intrinsics: torch.Tensor
     detected: Optional[torch.Tensor] = None
+    detection_counts: Optional[torch.Tensor] = None
     timings: dict = field(default_factory=dict, compare=False)
 
     def __post_init__(self) -> None:
@@ -56,6 +59,10 @@ class VideoAnalysis:
         if self.detected.dtype != torch.bool or tuple(self.detected.shape) != (m,):
             raise InputError(f"VideoAnalysis: detected must be a ({m},) bool tensor, "
                              f"got {self.detected.dtype} {tuple(self.detected.shape)}")
+        counts = self.detection_counts
+        if counts is not None and (counts.dtype != torch.long or tuple(counts.shape) != (m,)):
+            raise InputError(f"VideoAnalysis: detection_counts must be None or a ({m},) long tensor, "
+                             f"got {counts.dtype} {tuple(counts.shape)}")
 
     @property
     def step_ok(self) -> torch.Tensor:
@@ -79,6 +86,7 @@ class VideoAnalysis:
             "size": [int(s) for s in self.size],
             "intrinsics": self.intrinsics.tolist(),
             "detected": self.detected.tolist(),
+            "detection_counts": None if self.detection_counts is None else self.detection_counts.tolist(),
             "timings": {k: float(v) for k, v in self.timings.items()},
         }
 
@@ -98,6 +106,8 @@ class VideoAnalysis:
             size=tuple(int(s) for s in data["size"]),
             intrinsics=torch.tensor(data["intrinsics"], dtype=torch.float64),
             detected=torch.tensor(data["detected"], dtype=torch.bool).reshape(m),
+            detection_counts=None if data["detection_counts"] is None
+            else torch.tensor(data["detection_counts"], dtype=torch.long).reshape(m),
             timings=dict(data.get("timings", {})),
         )
 

@@ -1,4 +1,4 @@
-"""Keyframe selection: Balanced-TopK (paper eq. 1-2), TopK, Temporal-TopK and uniform."""
+"""Keyframe selection: Balanced-TopK (paper eq. 1-2), TopK, Temporal-TopK, uniform and the authors' code's rule."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ import torch
 
 from .errors import InputError
 
-__all__ = ["select_keyframes", "balanced_topk", "topk", "temporal_topk", "uniform", "valid_mask"]
+__all__ = ["select_keyframes", "balanced_topk", "topk", "temporal_topk", "uniform", "authors_balanced_topk",
+           "valid_mask"]
 
 
 def _richest(candidates: Sequence[int], class_sets: Sequence[frozenset]) -> int:
@@ -64,7 +65,66 @@ def uniform(class_sets: Sequence[frozenset], k: int) -> list[int]:
     return np.round(np.linspace(0, m - 1, k)).astype(int).tolist()
 
 
+def authors_balanced_topk(
+    class_sets: Sequence[frozenset],
+    detection_counts: Sequence[int],
+    k: int,
+    valid: Optional[Sequence[bool]] = None,
+) -> list[int]:
+    """The keyframe rule the authors' released code runs, NOT the paper's equations (see :func:`balanced_topk`).
+
+    ``get_index_with_selection_by_count_diverse`` and its fallback in ``tools/multi-proc-video-skip.py`` of
+    their repository (``Hoantrbl/SeeTrek``), re-implemented: on their own detections it returns exactly their
+    keyframes (``benchmarks/bench_selection.py``). Where it departs from eq. 1-2: frames are ranked by their
+    number of detections (boxes), counted twice, not by their number of classes; the segments cover all frames,
+    the global one included; and the pool of selected classes is the global frame's own set, so that frame,
+    met again in its segment, overlaps the whole pool and can be taken a second time.
+
+    The global frame has the most detections (earliest on ties). The frames are cut into ``k - 1`` segments
+    of ``M // (k - 1)`` frames, the last taking the remainder; each gives the frame minimising
+    ``(|C_t & C_sel| - 2 * n_t, t)`` (``n_t`` detections; ``|C_sel|`` for the global frame itself), and
+    ``C_sel`` grows.
+
+    Args:
+        class_sets: M detected class sets, one per frame, in time order.
+        detection_counts: M numbers of detections, one per frame.
+        k: number of keyframes.
+        valid: optional M bools, the frames in range (their time bounds); None: all.
+
+    Returns:
+        ``k`` sorted positions into the M frames, the global frame twice when its segment takes it again
+        (then ``k - 1`` distinct). With fewer than ``k`` valid frames, their fallback: ``k`` positions evenly
+        spaced over all M frames, truncated as ``np.linspace(0, M - 1, k, dtype=int)`` (repeating when
+        M < k); none when M = 0.
+    """
+    m = len(class_sets)
+    if len(detection_counts) != m or (valid is not None and len(valid) != m):
+        raise InputError(f"{m} class sets need as many detection counts and valid flags, got "
+                         f"{len(detection_counts)} and {m if valid is None else len(valid)}")
+    kept = [i for i in range(m) if valid is None or valid[i]]
+    if len(kept) < k:
+        return np.linspace(0, m - 1, k, dtype=int).tolist() if m else []
+    counts = [int(detection_counts[i]) for i in kept]
+    richest = min(range(len(kept)), key=lambda j: (-counts[j], j))
+    chosen, pool = [richest], set(class_sets[kept[richest]])
+
+    def score(j: int) -> tuple[int, int]:
+        overlap = len(pool) if j == richest else len(class_sets[kept[j]] & pool)
+        return overlap - 2 * counts[j], j
+
+    if k > 1:
+        length = len(kept) // (k - 1)
+        for segment in range(k - 1):
+            stop = (segment + 1) * length if segment < k - 2 else len(kept)
+            best = min(range(segment * length, stop), key=score)
+            chosen.append(best)
+            pool |= class_sets[kept[best]]
+    return sorted(kept[j] for j in chosen)
+
+
+# the rules of class sets alone; "authors" also needs each frame's number of detections
 _METHODS = {"balanced": balanced_topk, "topk": topk, "temporal": temporal_topk, "uniform": uniform}
+_KNOWN = (*_METHODS, "authors")
 
 
 def valid_mask(
@@ -107,22 +167,26 @@ def select_keyframes(
     k: int,
     method: str = "balanced",
     valid: Optional[torch.Tensor] = None,
+    detection_counts: Optional[Sequence[int]] = None,
 ) -> torch.Tensor:
     """Select keyframes among sampled frames.
 
     Args:
         class_sets: M detected class sets, one per sampled frame, in time order.
         k: number of keyframes.
-        method: ``"balanced"``, ``"topk"``, ``"temporal"`` or ``"uniform"``.
+        method: ``"balanced"``, ``"topk"``, ``"temporal"``, ``"uniform"`` or ``"authors"``
+            (:func:`authors_balanced_topk`, the rule of the authors' released code, not the paper's).
         valid: optional (M,) bool, the valid interval (see :func:`valid_mask`).
+        detection_counts: (M,) numbers of detections per frame; needed by ``"authors"`` only.
 
     Returns:
         (K',) long positions into the sampled frames, strictly increasing. ``K' = k`` whenever
-        at least ``k`` frames are valid. With fewer valid frames a warning is issued and ``k``
-        frames are taken uniformly from all sampled frames instead (all of them if fewer than ``k``).
+        at least ``k`` frames are valid, except that ``"authors"`` gives ``k - 1`` when its rule takes its
+        global frame twice. With fewer valid frames a warning is issued and ``k`` frames are taken
+        uniformly from all sampled frames instead (all of them if fewer than ``k``), for every method.
     """
-    if method not in _METHODS:
-        raise InputError(f"selection method {method!r} is not one of {sorted(_METHODS)}")
+    if method not in _KNOWN:
+        raise InputError(f"selection method {method!r} is not one of {sorted(_KNOWN)}")
     if not isinstance(k, int) or k < 1:
         raise InputError(f"number of keyframes must be a positive int, got {k!r}")
     m = len(class_sets)
@@ -132,6 +196,9 @@ def select_keyframes(
         valid = torch.ones(m, dtype=torch.bool)
     if valid.shape != (m,):
         raise InputError(f"valid mask has shape {tuple(valid.shape)}, expected ({m},)")
+    if method == "authors" and (detection_counts is None or len(detection_counts) != m):
+        raise InputError(f"selection 'authors' needs {m} detection counts, one per sampled frame, got "
+                         f"{'none' if detection_counts is None else len(detection_counts)}")
     candidates = torch.nonzero(valid).flatten().tolist()
     if len(candidates) < k:
         warnings.warn(
@@ -140,5 +207,9 @@ def select_keyframes(
             stacklevel=2,
         )
         return torch.tensor(uniform(class_sets, k), dtype=torch.long)
-    chosen = _METHODS[method]([class_sets[i] for i in candidates], k)
+    sets = [class_sets[i] for i in candidates]
+    if method == "authors":
+        chosen = sorted(set(authors_balanced_topk(sets, [int(detection_counts[i]) for i in candidates], k)))
+    else:
+        chosen = _METHODS[method](sets, k)
     return torch.tensor([candidates[i] for i in chosen], dtype=torch.long)

@@ -19,6 +19,8 @@ finite32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
 finite64 = st.floats(allow_nan=False, allow_infinity=False)
 PROPERTIES = settings(max_examples=150, deadline=None)
 keyframe_counts = st.integers(1, 12)
+# "authors" also needs detection counts and can give K - 1 frames: its properties are in test_selection.py
+methods = st.sampled_from([method for method in SELECTION_METHODS if method != "authors"])
 
 
 def select(sets, k, method, valid):
@@ -30,7 +32,7 @@ def select(sets, k, method, valid):
 
 
 @PROPERTIES
-@given(sets=class_sets, k=keyframe_counts, method=st.sampled_from(SELECTION_METHODS), data=st.data())
+@given(sets=class_sets, k=keyframe_counts, method=methods, data=st.data())
 def test_selection_gives_k_distinct_sorted_valid_frames_deterministically(sets, k, method, data):
     m = len(sets)
     valid = torch.tensor(data.draw(st.lists(st.booleans(), min_size=m, max_size=m)), dtype=torch.bool)
@@ -45,7 +47,7 @@ def test_selection_gives_k_distinct_sorted_valid_frames_deterministically(sets, 
 
 
 @PROPERTIES
-@given(sets=class_sets, k=keyframe_counts, method=st.sampled_from(SELECTION_METHODS),
+@given(sets=class_sets, k=keyframe_counts, method=methods,
        interval=st.integers(1, 8), fps=st.floats(1.0, 120.0), start=st.floats(0.0, 20.0), length=st.floats(0.0, 20.0))
 def test_keyframes_lie_inside_the_time_bounds(sets, k, method, interval, fps, start, length):
     indices = torch.arange(len(sets)) * interval
