@@ -4,6 +4,7 @@ Run from the repository root with the venv's python (needs the ``bench`` extra: 
 
     python benchmarks/bench_odometry.py [--frames N] [--sequences a,b] [--methods m,n] [--smoke] [--no-reference]
                                         [--jitter N] [--json PATH]
+    python benchmarks/bench_odometry.py --real [--clips a,b] [--frames N] [--smoke] [--threads 1]
 
 Each sequence (``sequences.py``: two real hand-held TUM RGB-D motions, a smooth walk, a pan, a static
 camera, a fast walk) is rendered once to H.264 and cached outside the repository. Every method reads the
@@ -23,6 +24,14 @@ with ``evo`` (``metrics.py``). Methods:
 
 ms/frame is per sampled frame, odometry only; decoding (with the grey frames) is timed separately. Numbers
 on a shared machine are indicative.
+
+``--real`` runs instead on real camera clips (``real_clips.py``: files of pinned Debian packages, sha256
+checked), which have no ground truth, with two tests that need none: a static camera with people or
+objects moving in view must stay put (rotation drift, translated steps), and a moving camera's clip run
+forwards and reversed must give the same path up to a similarity (Sim(3) residual over the forward path's
+spread). Ours against the authors' pipeline as they run it (an OpenCV exception drops the video) and with
+such a frame skipped instead. Writes ``results/odometry-real.json`` and the printed report beside it
+(``.txt``).
 """
 
 from __future__ import annotations
@@ -43,22 +52,26 @@ import torch
 
 from seetrek_torch import PROFILES, SeeTrekConfig
 from seetrek_torch.analysis import CameraTracker
+from seetrek_torch.cpu import machine_record
 from seetrek_torch.grey import odometry_size
+from seetrek_torch.intrinsics import default_intrinsics
 from seetrek_torch.synthetic import read_tum_trajectory
 from seetrek_torch.video import open_video
 
-from metrics import poses_from, score
-from reference_vo import KITTI_INTRINSICS, reference_odometry
+import real_clips
+from metrics import EST_ZERO, poses_from, score
+from reference_vo import KITTI_INTRINSICS, ReferenceOdometry, ReferenceTrack, _grey, reference_odometry
 from sequences import FPS, SEQUENCES, SMOKE_FRAMES, SMOKE_SEQUENCES, SMOKE_SIZE, cache_dir, render
 
 DEFAULT_JSON = Path(__file__).resolve().parent / "results" / "odometry.json"
+DEFAULT_REAL_JSON = DEFAULT_JSON.with_name("odometry-real.json")
 CONFIG = SeeTrekConfig()  # the library's defaults, the paper's N = 4
 
 
 class TimedScan:
     """Every ``interval``-th frame of a video in chunks, with the time spent decoding them."""
 
-    def __init__(self, video: Path, config: SeeTrekConfig) -> None:
+    def __init__(self, video: Path | torch.Tensor, config: SeeTrekConfig) -> None:
         self.video, self.config, self.decode_s = video, config, 0.0
 
     def chunks(self) -> Iterator[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
@@ -84,7 +97,7 @@ class TimedScan:
             yield chunk
 
 
-def run_ours(video: Path, config: SeeTrekConfig, jitter_seed: int | None = None) -> dict[str, Any]:
+def run_ours(video: Path | torch.Tensor, config: SeeTrekConfig, jitter_seed: int | None = None) -> dict[str, Any]:
     """seetrek_torch's odometry over the video: the pipeline's own :class:`CameraTracker`, chunk by chunk.
 
     ``jitter_seed``: first add seeded uniform noise of width ``JITTER`` to the grey frames (a quarter of a grey
@@ -110,15 +123,39 @@ def run_ours(video: Path, config: SeeTrekConfig, jitter_seed: int | None = None)
             "status_counts": {"essential": int(counts[0]), "rotation_only": int(counts[1]), "held": int(counts[2])}}
 
 
-def run_reference(video: Path, intrinsics: np.ndarray, config: SeeTrekConfig) -> dict[str, Any]:
-    """The authors' pipeline over the video; both readings of its poses."""
+def reference_skipping_throws(frames: Iterator[tuple[int, torch.Tensor]],
+                               intrinsics: np.ndarray) -> tuple[ReferenceTrack, list[int]]:
+    """The authors' odometry, a frame on which OpenCV throws skipped like one without an essential matrix
+    (not theirs: their ``try/except`` drops the whole video). Returns the track and the frames that threw."""
+    odometry, threw = ReferenceOdometry(intrinsics), []
+    for index, frame in frames:
+        start = time.perf_counter()
+        try:
+            odometry.update(index, _grey(frame))
+        except cv2.error:
+            threw.append(index)
+        odometry.track.compute_s += time.perf_counter() - start
+    return odometry.track, threw
+
+
+def run_reference(video: Path | torch.Tensor, intrinsics: np.ndarray, config: SeeTrekConfig,
+                  skip_throws: bool = False) -> dict[str, Any]:
+    """The authors' pipeline over the video; both readings of its poses. ``skip_throws``: see
+    :func:`reference_skipping_throws` (the frames that threw are in ``threw``)."""
     scan = TimedScan(video, config)
-    track = reference_odometry(scan.frames(), intrinsics)
+    threw = None
+    if skip_throws:
+        track, threw = reference_skipping_throws(scan.frames(), intrinsics)
+    else:
+        track = reference_odometry(scan.frames(), intrinsics)
     rotations, positions = np.stack(track.rotations), np.stack(track.positions)
     as_plotted = poses_from(rotations, positions)
-    return {"indices": track.frame_indices, "poses": as_plotted, "inverse": np.linalg.inv(as_plotted),
-            "sampled": track.sampled, "compute_s": track.compute_s, "decode_s": scan.decode_s,
-            "dropped": track.error, "skipped_frames": track.sampled - len(track.frame_indices)}
+    run = {"indices": track.frame_indices, "poses": as_plotted, "inverse": np.linalg.inv(as_plotted),
+           "sampled": track.sampled, "compute_s": track.compute_s, "decode_s": scan.decode_s,
+           "dropped": track.error, "skipped_frames": track.sampled - len(track.frame_indices)}
+    if threw is not None:
+        run["threw"] = threw
+    return run
 
 
 HEADLINE = ("ate_over_spread", "rpe_rot_median_deg", "dir_median_deg")
@@ -294,6 +331,274 @@ def spread(rows: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
+# ---- real footage (--real): no ground truth, two tests that need none ---------------------------------------
+
+REAL_METHODS = ("ours", "reference", "reference skip-throw")
+REAL_SMOKE_CLIPS = ("vtest", "visp_cube")
+REAL_SMOKE_FRAMES = 40
+STATIC_DRIFT_DEG = 1.0  # target for ours on a static camera: rotation drift below this, no translated step
+REVERSE_RATIO = 0.5  # target for ours: forward/reverse residual at most this share of the reference's
+
+
+def clip_intrinsics(clip: real_clips.Clip) -> torch.Tensor:
+    """The clip's documented camera matrix, else the library's default (60 degree horizontal FOV)."""
+    if clip.intrinsics is None:
+        return default_intrinsics(*clip.size)
+    fx, fy, cx, cy = clip.intrinsics
+    return torch.tensor([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
+def real_runs(frames: torch.Tensor, intrinsics: torch.Tensor, methods: list[str]) -> dict[str, dict[str, Any]]:
+    """Each method over the sampled frames (uint8 RGB, every one used: they are sampled already)."""
+    runners = {
+        "ours": lambda: run_ours(frames, _ours(intrinsics, interval=1)),
+        "reference": lambda: run_reference(frames, intrinsics.numpy(), CONFIG.replace(interval=1)),
+        "reference skip-throw": lambda: run_reference(frames, intrinsics.numpy(), CONFIG.replace(interval=1), True),
+    }
+    return {method: runners[method]() for method in methods}
+
+
+def _rotation_angles_deg(rotations: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Angle of ``reference^T R`` for each ``R`` of ``(N, 3, 3)``."""
+    cosine = (np.einsum("ij,nij->n", reference, rotations) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+
+
+def _run_facts(run: dict[str, Any]) -> dict[str, Any]:
+    row = {"sampled": run["sampled"], "dropped": run["dropped"],
+           "ms_per_frame": 1000 * run["compute_s"] / max(run["sampled"], 1)}
+    for key in ("status_counts", "skipped_frames", "threw"):
+        if key in run:
+            row[key] = run[key]
+    return row
+
+
+def static_row(run: dict[str, Any], indices: list[int]) -> dict[str, Any]:
+    """A static camera: the largest rotation of any pose from the first, and the steps whose centre moved.
+
+    A dropped run (the authors' ``try/except``) has no trajectory: their tool shows nothing for the video.
+    """
+    row = _run_facts(run)
+    if run["dropped"]:
+        row["dropped_at_frame"] = indices[run["sampled"] - 1]
+        return row
+    poses = run["poses"]
+    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    row.update(poses=len(poses), drift_deg=float(_rotation_angles_deg(poses[:, :3, :3], poses[0, :3, :3]).max()),
+               translated_steps=int((steps > EST_ZERO).sum()), path_length=float(steps.sum()))
+    return row
+
+
+def reverse_row(forward: dict[str, Any], backward: dict[str, Any], count: int) -> dict[str, Any]:
+    """A clip forwards against the same frames reversed: ``backward``'s trajectory reversed, aligned to
+    ``forward``'s by Sim(3) (Umeyama, evo), on the frames that both gave a pose. The residual is ``score``'s
+    ATE with the forward run as the truth: its RMS over the RMS distance of the forward centres from their
+    mean (the spread of ATE/spread); ``rpe_rot_median_deg`` compares their per-step rotations. For the
+    reference, the better of its two readings."""
+    row = {"forward": _run_facts(forward), "backward": _run_facts(backward)}
+    if forward["dropped"] or backward["dropped"]:
+        row["note"] = "dropped: " + (forward["dropped"] or backward["dropped"])
+        return row
+    ahead = {index: position for position, index in enumerate(forward["indices"])}
+    behind = {count - 1 - index: position for position, index in enumerate(backward["indices"])}
+    common = sorted(set(ahead) & set(behind))
+    row["common_poses"] = len(common)
+    readings = ["poses", "inverse"] if "inverse" in forward else ["poses"]
+    best = None
+    for reading in readings:
+        scores = score(forward[reading][[ahead[i] for i in common]], backward[reading][[behind[i] for i in common]],
+                       np.asarray(common, dtype=np.float64), degenerate=False)
+        scores["reading"] = "as plotted" if reading == "poses" and len(readings) > 1 else (
+            "inverse" if reading == "inverse" else None)
+        if best is None or (scores["ate_over_spread"] is not None
+                            and (best["ate_over_spread"] is None or scores["ate_over_spread"] < best["ate_over_spread"])):
+            best = scores
+    row.update({key: best[key] for key in ("ate_over_spread", "ate_rmse", "gt_spread", "rpe_rot_median_deg",
+                                           "rpe_rot_p90_deg", "ate_note", "reading")})
+    return row
+
+
+def run_real(args: argparse.Namespace) -> dict[str, Any]:
+    """Both tests on every chosen clip; the results as the JSON holds them."""
+    clips, static, reverse = {}, [], []
+    for name in args.clip_names:
+        clip = real_clips.CLIPS[name]
+        intrinsics = clip_intrinsics(clip)
+        clips[name] = {**clip.describe(), "intrinsics_used": intrinsics.tolist()}
+        for interval in clip.intervals if clip.test == "reverse" else clip.intervals[:1]:
+            if args.smoke and interval != clip.intervals[0]:
+                continue
+            started = time.perf_counter()
+            indices, frames = real_clips.sampled_frames(clip, interval, args.frames)
+            decode_s = time.perf_counter() - started
+            print(f"{name}: {len(indices)} frames sampled every {interval} ({decode_s:.1f} s)", file=sys.stderr)
+            common = {"clip": name, "interval": interval, "samples": len(indices),
+                      "source_frames": [indices[0], indices[-1]]}
+            if clip.test == "static":
+                for method, run in real_runs(frames, intrinsics, args.real_methods).items():
+                    static.append({**common, "method": method, **static_row(run, indices)})
+            else:
+                forward = real_runs(frames, intrinsics, args.real_methods)
+                backward = real_runs(frames.flip(0).contiguous(), intrinsics, args.real_methods)
+                for method in args.real_methods:
+                    reverse.append({**common, "method": method,
+                                    **reverse_row(forward[method], backward[method], len(indices))})
+            print(f"  {time.perf_counter() - started:.1f} s", file=sys.stderr)
+    return {"clips": clips, "static": static, "reverse": reverse}
+
+
+def _skips(row: dict[str, Any]) -> list[str]:
+    """The reference's frames without a pose: those on which OpenCV threw (skipped), and the others."""
+    if row.get("dropped"):
+        return []
+    threw = len(row.get("threw") or ())
+    others = (row.get("skipped_frames") or 0) - threw
+    return ([f"threw on {threw} frames (skipped)"] if threw else []) + (
+        [f"{others} frames without a pose"] if others else [])
+
+
+def _static_note(row: dict[str, Any]) -> str:
+    notes = []
+    if row.get("dropped"):
+        notes.append(f"DROPPED at frame {row['dropped_at_frame']}, threw: {row['dropped'].rsplit(' error: ', 1)[-1][:60]}")
+    notes += _skips(row)
+    if "status_counts" in row:
+        counts = row["status_counts"]
+        notes.append(f"E/R/H {counts['essential']}/{counts['rotation_only']}/{counts['held']}")
+    return ", ".join(notes)
+
+
+STATIC_COLUMNS = (
+    ("clip", 13, lambda r: r["clip"]),
+    ("method", 20, lambda r: r["method"]),
+    ("N", 2, lambda r: str(r["interval"])),
+    ("poses", 5, lambda r: _fmt(r.get("poses"), "d")),
+    ("drift deg", 9, lambda r: _fmt(r.get("drift_deg"), ".3f")),
+    ("translated", 10, lambda r: _fmt(r.get("translated_steps"), "d")),
+    ("path", 6, lambda r: _fmt(r.get("path_length"), ".1f")),
+    ("ms/fr", 6, lambda r: _fmt(r.get("ms_per_frame"), ".1f")),
+    ("note", 0, _static_note),
+)
+
+
+def _reverse_note(row: dict[str, Any]) -> str:
+    notes = [row["note"][:100]] if row.get("note") else []
+    if row.get("reading") == "inverse":
+        notes.append("inverse reading")
+    for direction in ("forward", "backward"):
+        facts = row[direction]
+        notes += [f"{direction}: {note}" for note in _skips(facts)]
+        if "status_counts" in facts:
+            counts = facts["status_counts"]
+            notes.append(f"{direction} E/R/H {counts['essential']}/{counts['rotation_only']}/{counts['held']}")
+    if row.get("ate_note") and row.get("ate_over_spread") is None:
+        notes.append(row["ate_note"])
+    return ", ".join(notes)
+
+
+REVERSE_COLUMNS = (
+    ("clip", 13, lambda r: r["clip"]),
+    ("method", 20, lambda r: r["method"]),
+    ("N", 2, lambda r: str(r["interval"])),
+    ("poses", 5, lambda r: _fmt(r.get("common_poses"), "d")),
+    ("resid/sprd", 10, lambda r: _fmt(r.get("ate_over_spread"), ".3f")),
+    ("RPEr med", 8, lambda r: _fmt(r.get("rpe_rot_median_deg"), ".3f")),
+    ("RPEr p90", 8, lambda r: _fmt(r.get("rpe_rot_p90_deg"), ".3f")),
+    ("note", 0, _reverse_note),
+)
+
+
+def _table(columns, rows: list[dict[str, Any]]) -> list[str]:
+    lines = ["  ".join(name.ljust(width) if width else name for name, width, _ in columns)]
+    for row in rows:
+        lines.append("  ".join(cell(row).ljust(width) if width else cell(row) for _, width, cell in columns))
+    return [line.rstrip() for line in lines]
+
+
+def real_targets(results: dict[str, Any]) -> list[str]:
+    """The two targets for ours, per clip (and interval)."""
+    lines = []
+    for row in results["static"]:
+        if row["method"] == "ours":
+            ok = row["drift_deg"] < STATIC_DRIFT_DEG and row["translated_steps"] == 0
+            lines.append(f"  static {row['clip']}: drift {row['drift_deg']:.3f} deg, {row['translated_steps']} "
+                         f"translated steps ({_check(ok)}: < {STATIC_DRIFT_DEG:g} deg and none)")
+    by_key = {(r["clip"], r["interval"], r["method"]): r for r in results["reverse"]}
+    for row in results["reverse"]:
+        if row["method"] != "ours":
+            continue
+        ours = row.get("ate_over_spread")
+        against = [(method, by_key.get((row["clip"], row["interval"], method)))
+                   for method in ("reference", "reference skip-throw")]
+        against = [(method, ref) for method, ref in against if ref and ref.get("ate_over_spread")]
+        text = f"  reverse {row['clip']} N={row['interval']}: ours {_fmt(ours, '.3f')}"
+        if ours is not None and against:
+            method, ref = against[0]
+            ratio = ours / ref["ate_over_spread"]
+            text += (f" = {ratio:.2f}x {method} {ref['ate_over_spread']:.3f} "
+                     f"({_check(ratio <= REVERSE_RATIO)} <= {REVERSE_RATIO}x)")
+        else:
+            text += " (no reference figure to compare)"
+        lines.append(text)
+    return lines
+
+
+def real_report(results: dict[str, Any]) -> str:
+    """The printed (and saved) real-footage report."""
+    machine = results["environment"]["machine_record"]["cpu"]
+    lines = [f"real footage (benchmarks/real_clips.py), {machine['model']}, {machine['cores']} cores, torch threads "
+             f"{results['environment']['torch_threads']}, OpenCV threads {results['environment']['opencv_threads']}",
+             "intrinsics: the clip's documented ones where it has them, else the library's default (60 degree "
+             "horizontal FOV), the same for every method"]
+    for name, clip in results["clips"].items():
+        intrinsics = clip["intrinsics_source"]
+        lines.append(f"  {name}: {clip['package']} {clip['version']} /{clip['member']} sha256 {clip['sha256'][:16]}..., "
+                     f"{clip['frames']} frames {clip['size'][1]}x{clip['size'][0]} at "
+                     f"{_fmt(clip['fps'], '.2f') if clip['fps'] else 'undocumented'} fps, intrinsics: {intrinsics}")
+    if results["static"]:
+        lines += ["", "static camera, people or objects moving: drift = largest rotation of any pose from the first; "
+                      "translated = steps whose centre moved", *_table(STATIC_COLUMNS, results["static"])]
+    if results["reverse"]:
+        lines += ["", "forwards vs the same frames reversed: Sim(3)-aligned residual RMS / RMS spread of the forward "
+                      "centres (poses: frames with a pose in both runs)", *_table(REVERSE_COLUMNS, results["reverse"])]
+    targets = real_targets(results)
+    if targets:
+        lines += ["", "targets for ours:", *targets]
+    lines.append(f"\ntotal {results['total_s']:.0f} s")
+    return "\n".join(lines)
+
+
+def environment() -> dict[str, Any]:
+    """Versions and threads, as every results file records them."""
+    return {"python": platform.python_version(), "torch": torch.__version__, "opencv": cv2.__version__,
+            "evo": evo.__version__, "torch_threads": torch.get_num_threads(),
+            "opencv_threads": cv2.getNumThreads(), "machine": platform.machine()}
+
+
+def main_real(args: argparse.Namespace) -> int:
+    """``--real``: both tests on the real clips; the report printed and saved beside the JSON."""
+    started = time.perf_counter()
+    try:
+        for name in args.clip_names:
+            real_clips.locate(real_clips.CLIPS[name])
+    except (real_clips.ClipMissing, real_clips.ClipMismatch) as exc:
+        print(f"bench_odometry --real: {exc}", file=sys.stderr)
+        return 2
+    results = run_real(args)
+    results = {"settings": {"real": True, "clips": args.clip_names, "frames": args.frames, "smoke": args.smoke,
+                            "methods": args.real_methods, "static_drift_deg": STATIC_DRIFT_DEG,
+                            "reverse_ratio": REVERSE_RATIO, "est_zero": EST_ZERO},
+               "environment": {**environment(), "machine_record": machine_record()},
+               "total_s": time.perf_counter() - started, **results}
+    report = real_report(results)
+    print(report)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(results, indent=1) + "\n")
+    args.json.with_suffix(".txt").write_text(report + "\n")
+    print(f"wrote {args.json} and {args.json.with_suffix('.txt').name}", file=sys.stderr)
+    return 0
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--frames", type=int, help="limit every sequence to its first N frames")
@@ -309,7 +614,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--jitter", type=int, default=0,
                         help=f"also run ours N times on grey frames with seeded noise of width {JITTER}, and print "
                              "the spread of the results (default 0)")
+    parser.add_argument("--real", action="store_true",
+                        help="instead of the rendered sequences, the real clips of real_clips.py: a static camera "
+                             "must stay put, forwards and reversed must agree (results: "
+                             f"{DEFAULT_REAL_JSON.name} and .txt; --smoke: {', '.join(REAL_SMOKE_CLIPS)} at "
+                             f"{REAL_SMOKE_FRAMES} frames)")
+    parser.add_argument("--clips", help=f"with --real: comma-separated subset of {','.join(real_clips.CLIPS)}")
     args = parser.parse_args(argv)
+    if args.real:
+        return _real_args(parser, args)
     names = args.sequences.split(",") if args.sequences else list(SMOKE_SEQUENCES if args.smoke else SEQUENCES)
     unknown = [name for name in names if name not in SEQUENCES]
     if unknown:
@@ -332,11 +645,29 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
+def _real_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> argparse.Namespace:
+    names = args.clips.split(",") if args.clips else list(REAL_SMOKE_CLIPS if args.smoke else real_clips.CLIPS)
+    unknown = [name for name in names if name not in real_clips.CLIPS]
+    if unknown:
+        parser.error(f"unknown clip(s) {unknown}; known: {', '.join(real_clips.CLIPS)}")
+    if args.frames is not None and args.frames < 2:
+        parser.error("--frames must be >= 2")
+    if args.smoke:
+        args.frames = min(args.frames or REAL_SMOKE_FRAMES, REAL_SMOKE_FRAMES)
+    args.clip_names = names
+    args.real_methods = ["ours"] if args.no_reference else list(REAL_METHODS)
+    if args.json is None:
+        args.json = cache_dir() / "odometry-real-smoke.json" if args.smoke else DEFAULT_REAL_JSON
+    return args
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
         cv2.setNumThreads(args.threads)
+    if args.real:
+        return main_real(args)
     started = time.perf_counter()
     rows, sequences = [], {}
     for name in args.names:
@@ -370,9 +701,7 @@ def main(argv: list[str] | None = None) -> int:
     results = {
         "settings": {"interval": CONFIG.interval, "fps": FPS, "size": list(args.size), "frames": args.frames,
                      "smoke": args.smoke, "methods": args.chosen, "jitter": args.jitter, "jitter_width": JITTER},
-        "environment": {"python": platform.python_version(), "torch": torch.__version__, "opencv": cv2.__version__,
-                        "evo": evo.__version__, "torch_threads": torch.get_num_threads(),
-                        "opencv_threads": cv2.getNumThreads(), "machine": platform.machine()},
+        "environment": environment(),
         "total_s": total_s,
         "sequences": sequences,
         "results": rows,
