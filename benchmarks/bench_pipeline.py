@@ -4,7 +4,7 @@ Run from the repository root with the venv's python (needs OpenCV and Ultralytic
 
     python benchmarks/bench_pipeline.py [--video PATH] [--size WxH] [--minutes M] [--runs R] [--json PATH]
                                         [--fast-overrides JSON] [--methods reference,paper,fast,floor]
-                                        [--cache-dir DIR] [--smoke]
+                                        [--cache-dir DIR] [--kernels auto|avx2] [--smoke]
 
 The default input is a rendered 2-minute walk of several laps through the textured room (``smooth_path``, two laps
 a minute), 640x480 at 30 fps, rendered a second at a time straight into the encoder and cached outside the
@@ -31,7 +31,12 @@ methods. Wall times are medians over ``--runs``; imports are outside the timed r
 Keyframe agreement with the reference: our K keyframes are matched one to one with the reference's (closest pairs
 first) when they lie within +-N source frames; for matched pairs the Jaccard index of the class sets (ours from
 the analysis, theirs from Ultralytics' detections) is averaged. Numbers on a shared machine are indicative; the
-JSON keeps every run and the load average around it.
+JSON keeps every run and the load average around it, the CPU (model, cores, vector flags) and the kernels each of
+our jobs chose for it.
+
+``--kernels avx2`` runs every job with the kernels an AVX2-only CPU gets: ``SEETREK_CPU_KERNELS=avx2`` (our
+choices, :mod:`seetrek_torch.cpu`), ``ATEN_CPU_CAPABILITY=avx2`` (torch's) and ``ONEDNN_MAX_CPU_ISA=AVX2``
+(oneDNN's), so that on a CPU with AVX-512 or AMX both paths are measured. onnxruntime has no such switch.
 """
 
 from __future__ import annotations
@@ -58,6 +63,9 @@ SMOKE_SECONDS, SMOKE_SIZE = 3.0, (240, 320)
 METHODS = ("reference", "paper", "fast", "floor")
 READ_AHEAD = 64  # sampled frames decoded before the detector floor times them
 PER_FRAME = ("detections", "class_sets")  # per-frame results: only for explain_agreement, not in the JSON
+# the environment of every job per --kernels: auto leaves the choices to each library
+KERNEL_ENVIRONMENTS = {"auto": {},
+                       "avx2": {"SEETREK_CPU_KERNELS": "avx2", "ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2"}}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -330,6 +338,10 @@ def worker(kind: str, spec: dict[str, Any], out: Path) -> int:
     load = os.getloadavg()[0]
     result = JOBS[kind](spec)
     result.update(peak_rss_mb=_peak_rss_mb(), load_before=load, load_after=os.getloadavg()[0])
+    if "seetrek_torch" in sys.modules:  # the reference's job does not import the library (2 s, 43 MB)
+        from seetrek_torch.cpu import kernel_choices
+
+        result["kernels"] = kernel_choices()
     out.write_text(json.dumps(result))
     return 0
 
@@ -520,10 +532,12 @@ def _check(ok: bool) -> str:
 
 
 def targets(results: dict[str, Any], ratio: dict[str, Any], agreement: dict[str, Any], size: tuple[int, int]) -> list[str]:
-    """Issue 4's reach, where this run measured it."""
+    """The speed and memory targets (issue 18's, on every CPU kind), where this run measured them. Keyframe
+    agreement with the reference is reported, not a target: bench_selection.py's comparison with our own paper
+    settings is the measure."""
     lines = []
-    for key, bound, better in (("reference / ours paper", 4.0, "higher"), ("reference / ours fast", 10.0, "higher"),
-                               ("ours paper / floor paper", 1.2, "lower"), ("ours fast / floor fast", None, None),
+    for key, bound, better in (("reference / ours paper", 4.5, "higher"), ("reference / ours fast", 10.0, "higher"),
+                               ("ours paper / floor paper", 1.25, "lower"), ("ours fast / floor fast", None, None),
                                ("our scan / raw decode", None, None)):
         value = ratio.get(key)
         if value is None:
@@ -533,7 +547,7 @@ def targets(results: dict[str, Any], ratio: dict[str, Any], agreement: dict[str,
         lines.append(f"  {key}: {value:.2f}x{verdict}")
     fast = agreement.get("ours fast")
     if fast:
-        lines.append(f"  ours fast keyframe agreement: {fast['matched']}/{fast['of']}  ({_check(fast['matched'] >= 6)} >= 6)")
+        lines.append(f"  ours fast keyframe agreement: {fast['matched']}/{fast['of']} (reported, not a target)")
     limit = 2500 if max(size) > 640 else 1500
     for name in ("ours paper", "ours fast"):
         if name in results:
@@ -551,6 +565,13 @@ def source_state() -> dict[str, str]:
         digest.update(path.name.encode() + b"\0" + path.read_bytes())
     head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True)
     return {"commit": head.stdout.strip() or "unknown", "sources_sha256": digest.hexdigest()[:16]}
+
+
+def _machine(kernels: str) -> dict[str, Any]:
+    """The CPU and the kernel choices of our library under ``--kernels`` (as the jobs saw them)."""
+    from seetrek_torch.cpu import cpu_info
+
+    return {"cpu": cpu_info().to_dict(), "kernels_requested": kernels, "environment": KERNEL_ENVIRONMENTS[kernels]}
 
 
 def _versions() -> dict[str, str]:
@@ -590,6 +611,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--cache-dir", type=Path,
                         help="where renders are cached (default $SEETREK_CACHE_DIR/bench, else "
                              "~/.cache/seetrek_torch/bench); the detector is found as usual")
+    parser.add_argument("--kernels", choices=sorted(KERNEL_ENVIRONMENTS), default="auto",
+                        help="auto: the kernels each library picks for this CPU; avx2: those of an AVX2-only CPU")
     parser.add_argument("--smoke", action="store_true",
                         help=f"CI mode: {SMOKE_SECONDS:g} s at {SMOKE_SIZE[1]}x{SMOKE_SIZE[0]}, 1 run, every method")
     parser.add_argument("--json", type=Path, help=f"results file (default {DEFAULT_JSON}; smoke: in the cache dir)")
@@ -644,7 +667,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench-pipeline-") as folder:
         # their tool as it runs on a machine without a network: no downloads, no settings in the home folder
         env = {**os.environ, "YOLO_OFFLINE": "True", "YOLO_AUTOINSTALL": "False",
-               "YOLO_CONFIG_DIR": str(Path(folder) / "ultralytics")}
+               "YOLO_CONFIG_DIR": str(Path(folder) / "ultralytics"), **KERNEL_ENVIRONMENTS[args.kernels]}
         for run in range(args.runs):
             for name, (kind, spec) in jobs.items():
                 runs[name].append(run_job(kind, spec, env, Path(folder)))
@@ -670,10 +693,14 @@ def main(argv: list[str] | None = None) -> int:
         for key in PER_FRAME:
             row.pop(key, None)
     first = next(iter(results.values()))
+    machine = _machine(args.kernels)
+    job_kernels = {name: found[0]["kernels"] for name, found in runs.items() if "kernels" in found[0]}
     frames, size = first.get("frames"), tuple(video.get("size") or args.size)
     print(f"\n{Path(video['path']).name}: {frames} frames, {size[1]}x{size[0]}, N={paper.interval}, K={paper.keyframes}, "
           f"{args.runs} run(s); fast profile {json.dumps(args.fast_overrides)}; load average {load_start[0]:.1f} "
           f"at the start on {os.cpu_count()} cores")
+    print(f"CPU: {machine['cpu']['model']}, {machine['cpu']['cores']} cores, flags {' '.join(machine['cpu']['flags'])}; "
+          f"kernels {args.kernels}: {json.dumps(job_kernels)}")
     print(table(results, floor, agreement, args.runs))
     print("\nratios and issue 4 targets:")
     print("\n".join(targets(results, ratio, agreement, size)))
@@ -703,7 +730,8 @@ def main(argv: list[str] | None = None) -> int:
         "settings": {"runs": args.runs, "smoke": args.smoke, "interval": paper.interval, "keyframes": paper.keyframes,
                      "fast_overrides": args.fast_overrides, "fast_config": {k: getattr(fast, k) for k in args.fast_overrides},
                      "methods": args.methods, "laps_per_minute": LAPS_PER_MINUTE},
-        "environment": {**_versions(), "load_average_start": list(load_start), "load_average_end": list(os.getloadavg()),
+        "environment": {**_versions(), "machine": machine, "job_kernels": job_kernels,
+                        "load_average_start": list(load_start), "load_average_end": list(os.getloadavg()),
                         "source_start": source_start, "source_end": source_end},
         "video": video,
         "results": results,

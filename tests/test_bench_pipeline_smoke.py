@@ -47,6 +47,10 @@ def test_pipeline_benchmark_smoke_run(tmp_path, built_detector):
     assert set(data["floor"]) == {"paper", "fast"}
     assert all(value is not None and value > 0 for value in data["ratios"].values())
     assert len(list((tmp_path / "cache").glob("walk-*/video.mp4"))) == 1
+    machine = data["environment"]["machine"]  # every result names the CPU and the kernels chosen for it
+    assert machine["cpu"]["model"] and machine["cpu"]["cores"] >= 1 and machine["kernels_requested"] == "auto"
+    kernels = data["environment"]["job_kernels"]
+    assert "reference" not in kernels and kernels["ours paper"]["matcher_dtype"] in ("float32", "bfloat16")
 
 
 def test_selection_benchmark_smoke_run(tmp_path, built_detector):
