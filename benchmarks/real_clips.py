@@ -224,10 +224,12 @@ def sampled_frames(clip: Clip, interval: int, max_frames: int | None = None) -> 
 
         grey = np.stack([cv2.imread(str(found[index]), cv2.IMREAD_GRAYSCALE) for index in wanted])
         return wanted, torch.from_numpy(grey)[:, None].expand(-1, 3, -1, -1).contiguous()
-    keep, step = set(wanted), interval if start % interval == 0 else 1
-    frames = []
+    # every frame decoded, in the decoder's order: box.mp4's packets carry pts = dts although the stream has
+    # B-frames, and open_video's sampled scan, which picks frames by timestamp, then returns neighbours
+    # (its frame 4 is frame 3, ...; seetrek_torch/video.py, not this benchmark's to change)
+    keep, frames = set(wanted), []
     with open_video(found) as video:
-        for indices, chunk in video.iter_sampled(step):
+        for indices, chunk in video.iter_sampled(1):
             frames.extend(frame for index, frame in zip(indices.tolist(), chunk) if index in keep)
             if indices[-1] >= stop - 1:
                 break
