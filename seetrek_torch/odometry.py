@@ -115,13 +115,15 @@ class _Track:
 @dataclass
 class _Matched:
     """A frame matched against a keyframe: index pairs (P, 2), unit bearings (P, 3) in both, the best
-    pure rotation (3, 3) and the median misfit of that rotation in pixels (the parallax)."""
+    pure rotation (3, 3), the median misfit of that rotation in pixels (the parallax) and how many
+    matches it fits within ``ransac_threshold_px`` (the still part of the view)."""
 
     pairs: torch.Tensor
     b1: torch.Tensor
     b2: torch.Tensor
     rotation: torch.Tensor
     parallax: float
+    still: int
 
 
 class Odometry:
@@ -133,6 +135,13 @@ class Odometry:
     - if the keyframe has points of known depth, the pose comes from them (robust Gauss-Newton PnP,
       started from the last pose and from no motion, the better kept); they fix the scale and
       resolve the rotation/translation ambiguity of near-planar views;
+    - a view that moved by more than the keyframe parallax, but of which a pure rotation still fits at
+      least ``still_share`` of the matches within ``ransac_threshold_px`` (and ``min_inliers`` of them), is
+      a still camera with something moving in front of it (a hand with an object): only the rotation is
+      taken. Otherwise the moving part's matches would make a translation, and the depths triangulated
+      from it would carry that translation on. On real clips such views had 25-41% of their matches that
+      close; on rendered hand-held walks, whose distant points fit a rotation best, at most 15%
+      (``bench_odometry.py --real``, ``benchmarks/NOTES.md`` entry 38);
     - else, if a pure rotation explains the matches, only the rotation is taken and the centre holds,
       so a static camera or a pan does not drift. "Explains" means a median misfit below
       ``keyframe_parallax_px`` with ``scale="relative"``, where the two-view pose seeds the depths of
@@ -166,6 +175,7 @@ class Odometry:
         "min_inliers": 20,
         "min_parallax_px": 1.0,
         "keyframe_parallax_px": 4.0,
+        "still_share": 0.2,
         "rekey_fraction": 0.5,
         "ransac_threshold_px": 0.5,
         "ransac_batch": 16,
@@ -267,7 +277,8 @@ class Odometry:
         rotation, residual = rotation_ransac(
             b1, b2, self._focal, c["ransac_threshold_px"], c["rotation_hypotheses"], self._generator
         )
-        return _Matched(pairs, b1, b2, rotation, float(residual.median()))
+        still = int((residual < c["ransac_threshold_px"]).sum())
+        return _Matched(pairs, b1, b2, rotation, float(residual.median()), still)
 
     def _new_keyframe(self, track: _Track, keypoints, descriptors, depths: Optional[torch.Tensor] = None) -> None:
         if depths is None:
@@ -301,7 +312,10 @@ class Odometry:
             return self._hold(track, keypoints, descriptors)
         track.held = 0
         kf.matches = kf.matches or m.pairs.shape[0]
-        rekey = m.parallax >= c["keyframe_parallax_px"] or m.pairs.shape[0] < c["rekey_fraction"] * kf.matches
+        moved = m.parallax >= c["keyframe_parallax_px"]
+        rekey = moved or m.pairs.shape[0] < c["rekey_fraction"] * kf.matches
+        if moved and m.still >= max(c["min_inliers"], c["still_share"] * m.pairs.shape[0]):
+            return self._rotation_step(track, m.rotation, rekey, keypoints, descriptors)
         known = kf.depths[m.pairs[:, 0]]
         if c["scale"] == "relative" and int(torch.isfinite(known).sum()) >= c["min_pnp_points"]:
             if self._pnp_step(track, m, known, rekey, keypoints, descriptors):

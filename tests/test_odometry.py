@@ -308,3 +308,28 @@ def test_trajectory_is_what_update_returned_without_a_split(features):
     assert torch.equal(est_r, torch.stack([p[0] for p in returned]))
     assert torch.equal(est_c, torch.stack([p[1] for p in returned]))
     assert status.tolist() == [int(p[2]) for p in returned]
+
+
+def test_still_camera_with_an_object_moving_in_front_stays_put():
+    """A still camera over a scene (40% of the matches) while an object close by (60%) is brought nearer: the
+    object's matches alone would make a translation; the still part keeps the centre where it is. (An object
+    moving across the view instead looks like a turn of the camera, which no two views can tell apart.)"""
+    g = torch.Generator().manual_seed(4)
+    background = torch.cat([torch.rand(160, 2, generator=g, dtype=torch.float64) * 6 - 3,
+                            torch.full((160, 1), 6.0, dtype=torch.float64)], 1)
+    thing = torch.cat([torch.rand(240, 2, generator=g, dtype=torch.float64) * 0.8 - 0.4,
+                       1.5 + torch.rand(240, 1, generator=g, dtype=torch.float64) * 0.3], 1)
+    descriptors = torch.where(torch.rand(400, 256, generator=g) < 0.5, 1.0, -1.0)
+    noise = torch.Generator().manual_seed(5)
+    for still_share, moves in ((0.2, False), (1.01, True)):  # 1.01: the rule off, the camera "moves"
+        odometry = Odometry(FLOOR_K, still_share=still_share)
+        for step in range(12):
+            points = torch.cat([background, thing + torch.tensor([0.01 * step, 0.0, -0.04 * step],
+                                                                dtype=torch.float64)])
+            pixels = points @ FLOOR_K.T
+            pixels = pixels[:, :2] / pixels[:, 2:] + torch.randn(400, 2, generator=noise, dtype=torch.float64) * 0.2
+            rotation, center, status = odometry.update(pixels.float(), descriptors)
+        assert torch.isfinite(center).all()
+        assert (center.norm() > 0) == moves, (still_share, center)
+        if not moves:
+            assert rotation_angle_deg(rotation) < 0.5 and status == StepStatus.ROTATION
