@@ -30,6 +30,7 @@ from pathlib import Path
 import torch
 
 from seetrek_torch import synthetic
+from seetrek_torch.cpu import machine_record
 from seetrek_torch.distributed import preprocess, read_records, start_local_ray
 from seetrek_torch.intrinsics import default_intrinsics
 from sequences import cache_dir
@@ -108,7 +109,8 @@ def main() -> None:
         print(" | ".join(str(row[h]) for h in header))
     if args.json:
         environment = {"python": platform.python_version(), "torch": torch.__version__,
-                       "cores": len(os.sched_getaffinity(0)), "platform": platform.platform()}
+                       "cores": len(os.sched_getaffinity(0)), "platform": platform.platform(),
+                       "machine_record": machine_record()}
         settings = {key: value for key, value in vars(args).items() if key not in ("json", "one")}
         args.json.write_text(json.dumps({"settings": settings, "environment": environment, "results": rows}, indent=1))
 

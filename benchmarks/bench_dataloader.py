@@ -28,6 +28,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from seetrek_torch import SeeTrek, SeeTrekCollator
+from seetrek_torch.cpu import machine_record
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "examples" / "data" / "room.mp4"
@@ -83,7 +84,8 @@ def main() -> None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         settings = {"video": os.path.relpath(args.video, ROOT), "videos": args.videos, "questions": args.questions,
                     "cores": os.cpu_count(), "torch": torch.__version__, "python": platform.python_version()}
-        args.json.write_text(json.dumps({"settings": settings, "rows": rows}, indent=2) + "\n")
+        args.json.write_text(json.dumps({"settings": settings, "machine_record": machine_record(), "rows": rows},
+                                        indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -569,10 +569,10 @@ def real_report(results: dict[str, Any]) -> str:
 
 
 def environment() -> dict[str, Any]:
-    """Versions and threads, as every results file records them."""
+    """Versions, threads, the CPU and the kernels chosen for it, as every results file records them."""
     return {"python": platform.python_version(), "torch": torch.__version__, "opencv": cv2.__version__,
             "evo": evo.__version__, "torch_threads": torch.get_num_threads(),
-            "opencv_threads": cv2.getNumThreads(), "machine": platform.machine()}
+            "opencv_threads": cv2.getNumThreads(), "machine": platform.machine(), "machine_record": machine_record()}
 
 
 def main_real(args: argparse.Namespace) -> int:
@@ -588,7 +588,7 @@ def main_real(args: argparse.Namespace) -> int:
     results = {"settings": {"real": True, "clips": args.clip_names, "frames": args.frames, "smoke": args.smoke,
                             "methods": args.real_methods, "static_drift_deg": STATIC_DRIFT_DEG,
                             "reverse_ratio": REVERSE_RATIO, "est_zero": EST_ZERO},
-               "environment": {**environment(), "machine_record": machine_record()},
+               "environment": environment(),
                "total_s": time.perf_counter() - started, **results}
     report = real_report(results)
     print(report)

@@ -186,9 +186,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{Path(video).name}: {args.minutes:g} min at {args.size[1]}x{args.size[0]}, {len(found['frames'])} frames "
           f"sampled (every {min(INTERVALS)}th), K = {KEYFRAMES}, one thread per detector")
     print(table(compared))
+    from seetrek_torch.cpu import machine_record
+
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps({"video": video, "minutes": args.minutes, "size": list(args.size),
-                                     "sizes": args.sizes, **compared,
+                                     "sizes": args.sizes, "machine_record": machine_record(), **compared,
                                      "class_sets": {size: [sorted(set(n)) for n in per_frame]
                                                     for size, per_frame in found["names"].items()},
                                      "frames": found["frames"]}))
