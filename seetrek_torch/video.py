@@ -7,7 +7,12 @@ of a 2-minute 640x480 walk in ~0.8 s against ~1.3 s with decord (~1.2 s with one
 pixel the same frames. Where a seek lands past the keyframe asked for (MPEG-TS seeks by byte position),
 reads decode from the start instead. Where every frame has a pts of its own, PyAV scans let FFmpeg skip
 the frames that are neither sampled nor referenced by others (2-minute walk at N = 4: 2,511 of 3,600
-frames decoded, 5.6 against 6.7 CPU-s). Scans for odometry (:meth:`VideoSource.iter_sampled_with_grey`) take
+frames decoded, 5.6 against 6.7 CPU-s). Where a stream with B-frames carries its decode timestamps as pts
+(a muxer bug of real files, OpenCV's sample ``box.mp4`` among them: pts that never decrease in decode
+order on a stream whose decoder reorders frames), the rank of a pts is not the frame's place: the first
+scan of such a file decodes every frame and counts them in the decoder's output order, the order players
+show, reads before it decode from the start, and later scans and reads know each frame by the pts it
+carried in that scan. Scans for odometry (:meth:`VideoSource.iter_sampled_with_grey`) take
 each frame's grey from FFmpeg's luma plane, scaled in C, instead of from its RGB in torch.
 ``reader="decord"`` (the reader of MLLM tooling) trusts the container's frame count and loops forever in
 native code on a frame past the real end (dmlc/decord#373) until a scan has measured the count.
@@ -20,7 +25,9 @@ reads, and the grey of scans for odometry (stretched from the stored luma in FFm
 the unturned grey size, then turned like the RGB). Turns are tensor transposes and flips, not resampling;
 frames of files shown as stored take the same path as ever. decord gets such files wrong, so
 ``reader="decord"`` reads them with PyAV (a file decord reads right costs one PyAV frame decode more to
-open). Tensors are taken as shown.
+open). decord's reads by index land on neighbouring frames of streams with B-frames that carry decode
+timestamps as pts, so ``reader="decord"`` reads those with PyAV too (which costs a file with B-frames
+demuxing a packet or two more to open). Tensors are taken as shown.
 
 Every open, scan and read of a file runs on a watched thread: a decoder that produces no frame (and a demuxer
 no packet) for :func:`decode_timeout` seconds, a stalled network mount or a decoder stuck in a loop, is
@@ -39,7 +46,7 @@ import warnings
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import closing
 from dataclasses import dataclass, replace
-from typing import Callable, Iterator, Sequence, TypeVar
+from typing import Callable, Iterable, Iterator, Sequence, TypeVar
 
 import av
 from av.video.reformatter import VideoReformatter
@@ -245,7 +252,8 @@ def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: flo
         video: a path, or a uint8 ``(T, 3, H, W)`` RGB tensor.
         reader: ``"auto"`` or ``"pyav"`` (PyAV scans and reads), or ``"decord"`` (which trusts the
             container's frame count until a scan has measured it; PyAV reads files whose frames are not
-            shown as stored, which decord turns wrongly); ignored for a tensor.
+            shown as stored, which decord turns wrongly, and streams with B-frames whose pts are their decode
+            timestamps, whose frames decord reads by index wrongly); ignored for a tensor.
         fps: frame rate of a tensor (files carry their own).
         decoder_threads: FFmpeg threads of PyAV's decoder; None lets FFmpeg choose (one per core).
 
@@ -274,19 +282,37 @@ def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: flo
 
 
 def _decord_unless_turned(path: str, threads: int | None) -> VideoSource:
-    """decord's reader, or PyAV's for a file not shown as stored, which decord gets wrong (0.6): it ignores
-    the sample aspect ratio and mirrors (a left-right mirror comes out turned by a half turn instead), and
-    gives frames of a quarter turn four channels of scrambled pixels. Asking PyAV costs opening the file and
-    decoding one frame (~20 ms at 640x480)."""
+    """decord's reader, or PyAV's for a file decord gets wrong (0.6).
+
+    A file not shown as stored: decord ignores the sample aspect ratio and mirrors (a left-right mirror
+    comes out turned by a half turn instead), and gives frames of a quarter turn four channels of scrambled
+    pixels. Asking PyAV costs opening the file and decoding one frame (~20 ms at 640x480).
+
+    A stream with B-frames whose pts are its decode timestamps (:func:`_pts_in_decode_order`): decord's
+    scans decode in order, but its reads by index seek by pts and land a frame or two off (frame 37 of
+    OpenCV's box.mp4 is its frame 35). Asking PyAV costs, for a stream with B-frames, demuxing on past the
+    first frame up to the first pts lower than one before it (the next packet or two; every packet of such
+    a file).
+    """
     try:
         with av.open(path) as container:
             stream = container.streams.video[0]
             stream.thread_count = 1
-            first = next(container.decode(stream), None)
+            packets, timestamps, first = _demux(container), [], None
+            for packet in packets:  # container.decode(stream), noting the pts of the frames' packets
+                if packet.size and not packet.is_discard:
+                    timestamps.append(packet.pts)
+                frames = packet.decode()
+                if frames:
+                    first = frames[0]
+                    break
             display = display_of(first, stream, path) if first is not None else Display()
+            later = (packet.pts for packet in packets if packet.size and not packet.is_discard)
+            misordered = display.is_plain and first is not None and _pts_in_decode_order(
+                stream.codec_context.has_b_frames, itertools.chain(timestamps, later))
     except (av.FFmpegError, UnicodeDecodeError, IndexError):  # decord reports what it makes of the file
-        display = Display()
-    return _DecordVideo(path) if display.is_plain else _PyAVVideo(path, threads)
+        display, misordered = Display(), False
+    return _DecordVideo(path) if display.is_plain and not misordered else _PyAVVideo(path, threads)
 
 
 class _TensorVideo(VideoSource):
@@ -329,9 +355,10 @@ class _PyAVVideo(VideoSource):
     def __init__(self, path: str, threads: int | None = None) -> None:
         self._path = path
         self._threads = threads
-        # pts and keyframe flag of every frame, in presentation order; from a finished scan, or from
-        # demuxing on the first read when no scan came first.
-        self._timestamps: list[int] | None = None
+        # pts and keyframe flag of every frame, in presentation order; from a finished scan (the pts each
+        # frame carried, in the order the decoder gave them), or from demuxing on the first read when no scan
+        # came first (sorted pts; None where no pts or the pts are decode timestamps, see _index_packets).
+        self._timestamps: list[int | None] | None = None
         self._keyframes: list[bool] | None = None
         self._seeks_land = True  # False once a seek landed past its keyframe (MPEG-TS): reads decode from the start
         with self._open() as container:
@@ -467,7 +494,8 @@ class _PyAVVideo(VideoSource):
                        grey_size: tuple[int, int] | None) -> Iterator[tuple[int, Tensor, Tensor | None]]:
         """The scan for frames known by their packets' pts: the decoder skips the frames that neither are
         sampled nor serve as references (a third of an x264 stream with B-frames; 2-minute 640x480 walk at
-        N = 4: 3.8 against 4.7 CPU-s). Each frame's index is the rank of its pts.
+        N = 4: 3.8 against 4.7 CPU-s). Each frame's index is the place of its pts among ``_timestamps``: the
+        rank of its pts, or, after a scan of every frame, its place in that scan (for pts out of order).
 
         Frames skipped on purpose count as decoded. Returns None when done, or the last index yielded
         once a decoded frame carries a pts no packet has (the caller then scans every frame).
@@ -497,7 +525,8 @@ class _PyAVVideo(VideoSource):
         return None
 
     def _timestamps_identify_frames(self) -> bool:
-        """Whether every frame has a pts of its own (demuxing the file first when no scan came before)."""
+        """Whether every frame has a pts of its own whose place is known (demuxing the file first when no
+        scan came before): not for pts that are decode timestamps until a scan has decoded every frame."""
         if self._timestamps is None:
             self._index_packets()
         timestamps = self._timestamps
@@ -581,13 +610,23 @@ class _PyAVVideo(VideoSource):
         return found
 
     def _index_packets(self) -> None:
-        """Frame timestamps and keyframe flags from the packets, without decoding."""
+        """Frame timestamps and keyframe flags from the packets, without decoding.
+
+        Sorting the pts puts the frames in presentation order, unless the pts are decode timestamps on a
+        stream whose decoder reorders frames (:func:`_pts_in_decode_order`): then the timestamps are left
+        unknown (None), which makes scans decode and count every frame, and reads decode from the start.
+        """
         with self._open() as container:
+            reorders = container.streams.video[0].codec_context.has_b_frames
             packets = [(packet.pts, bool(packet.is_keyframe)) for packet in _demux(container)
                        if packet.size and not packet.is_discard]
-        if all(pts is not None for pts, _ in packets):
+        timestamps = [pts for pts, _ in packets]
+        if _pts_in_decode_order(reorders, timestamps):
+            timestamps = [None] * len(packets)
+        elif None not in timestamps:
             packets.sort()  # decode order to presentation order
-        self._timestamps = [pts for pts, _ in packets]
+            timestamps = [pts for pts, _ in packets]
+        self._timestamps = timestamps
         self._keyframes = [is_key for _, is_key in packets]
 
 
@@ -735,6 +774,26 @@ def _demux(container: av.container.InputContainer) -> Iterator[av.Packet]:
     for packet in container.demux(container.streams.video[0]):
         _beat()
         yield packet
+
+
+def _pts_in_decode_order(reorders: bool, timestamps: Iterable[int | None]) -> bool:
+    """Whether packets' pts (in decode order) are decode timestamps on a stream whose decoder reorders frames.
+
+    With B-frames (FFmpeg's ``has_b_frames``, which it learns from the stream's parameters or guesses from
+    its first frames on opening), frames are shown in another order than they are decoded, so true pts
+    decrease somewhere in decode order, within the first group of pictures; pts that never do (all known)
+    cannot be the order frames are shown in, but that of their decoding: a muxer bug that real files have
+    (OpenCV's box.mp4: FFmpeg shows its frames with the pts 0, 101000, 67000, 134000, 34000, ...). Stops at
+    the first decrease.
+    """
+    if not reorders:
+        return False
+    previous, seen = None, False
+    for pts in timestamps:
+        if pts is None or (previous is not None and pts < previous):
+            return False
+        previous, seen = pts, True
+    return seen
 
 
 def _count_from_duration(container: av.container.InputContainer, stream: av.video.VideoStream, fps: float) -> int:

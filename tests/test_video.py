@@ -363,3 +363,61 @@ def test_frames_of_another_size_are_rescaled_and_made_grey_in_torch(frames, tmp_
     assert torch.equal(indices, torch.arange(0, NUM_FRAMES, 4)) and rgb.shape[-2:] == (HEIGHT, WIDTH)
     same = [torch.equal(ours, theirs) for ours, theirs in zip(grey, grey_frames(rgb, (90, 120)))]
     assert same == [index >= 20 for index in indices.tolist()]
+
+
+def with_decode_timestamps_as_pts(source, path) -> None:
+    """Remux ``source`` with every packet's pts set to its dts (both from 0): B-frames stored with pts in
+    decode order, as some muxers write them (OpenCV's sample box.mp4). The frames are the same bitstream."""
+    with av.open(str(source)) as original, av.open(str(path), "w") as remuxed:
+        stream = remuxed.add_stream_from_template(original.streams.video[0])
+        first = None
+        for packet in original.demux(original.streams.video[0]):
+            if packet.dts is None:  # the demuxer's empty packet at the end
+                continue
+            first = packet.dts if first is None else first
+            packet.pts = packet.dts = packet.dts - first
+            packet.stream = stream
+            remuxed.mux(packet)
+
+
+@pytest.fixture(scope="module")
+def decode_timestamps_clip(clip, tmp_path_factory):
+    path = tmp_path_factory.mktemp("decode_timestamps") / "pts_equal_dts.mp4"
+    with_decode_timestamps_as_pts(clip, path)
+    return path
+
+
+@pytest.mark.parametrize("reader", READERS)
+def test_b_frames_with_decode_timestamps_as_pts_come_out_in_the_order_shown(clip, decode_timestamps_clip, reader):
+    path = decode_timestamps_clip
+    expected = decode_packed(path)  # every frame in FFmpeg's output order, as players show them
+    assert torch.equal(expected, decode_packed(clip))
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        assert all(packet.pts == packet.dts for packet in container.demux(stream) if packet.size)
+    with av.open(str(path)) as container:
+        shown = [frame.pts for frame in container.decode(video=0)]
+    assert shown != sorted(shown) and len(set(shown)) == NUM_FRAMES  # pts ranks are not the frames' places
+    with open_video(clip) as plain:
+        assert plain._timestamps_identify_frames()  # well-formed B-frames: pts sorted from the packets
+    wanted = [37, 5, 22, 5, 2, 39]
+    with open_video(path, reader=reader) as source:
+        assert isinstance(source, video._PyAVVideo)  # decord's reads by index land off, see below
+        assert not source._timestamps_identify_frames()
+        assert torch.equal(source.read(wanted), expected[wanted])  # before a scan: from the start
+        for interval in (4, 3):  # every frame counted, then the pts each frame carried in that scan
+            indices, decoded = scan(source, interval, chunk_size=3)
+            assert torch.equal(indices, torch.arange(0, NUM_FRAMES, interval))
+            assert torch.equal(decoded, expected[::interval]) and source.info.num_frames == NUM_FRAMES
+        assert source._timestamps == shown
+        indices, rgb, grey = grey_scan(source, 4, (60, 80))
+        assert torch.equal(indices, torch.arange(0, NUM_FRAMES, 4)) and torch.equal(rgb, expected[::4])
+        assert (grey - grey_frames(rgb, (60, 80))).abs().mean() < 0.01
+        assert torch.equal(source.read(wanted), expected[wanted])  # after a scan: seeking
+    with open_video(path) as source:
+        indices, rgb, grey = grey_scan(source, 4, (60, 80))  # the grey scan as a file's first
+        assert torch.equal(indices, torch.arange(0, NUM_FRAMES, 4)) and torch.equal(rgb, expected[::4])
+    if reader == "decord":  # decord 0.6 itself decodes scans in order, but lands a frame off in reads
+        import decord
+        batch = decord.VideoReader(str(path), ctx=decord.cpu(0)).get_batch(wanted).asnumpy()
+        assert not torch.equal(torch.from_numpy(batch).permute(0, 3, 1, 2), expected[wanted])
