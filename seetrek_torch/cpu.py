@@ -1,7 +1,7 @@
 """What this CPU computes fast: its vector features, and the kernels chosen from them.
 
 The machines this library runs on differ in what they do natively: an AMD EPYC with AVX2 only multiplies
-bfloat16 matrices through emulation (500x500x256: 18.6 ms against 1.7 ms in float32), an Intel CPU with
+bfloat16 matrices through emulation (512x512x256: 18.6 ms against 1.7 ms in float32), an Intel CPU with
 AMX or AVX-512 BF16 does it faster than float32. Kernels whose speed depends on that are chosen here, once,
 from the CPU's flags; every choice gives the same results (tested), only the time differs.
 

@@ -138,10 +138,11 @@ class Odometry:
     - a view that moved by more than the keyframe parallax, but of which a pure rotation still fits at
       least ``still_share`` of the matches within ``ransac_threshold_px`` (and ``min_inliers`` of them), is
       a still camera with something moving in front of it (a hand with an object): only the rotation is
-      taken. Otherwise the moving part's matches would make a translation, and the depths triangulated
-      from it would carry that translation on. On real clips such views had 25-41% of their matches that
-      close; on rendered hand-held walks, whose distant points fit a rotation best, at most 15%
-      (``bench_odometry.py --real``, ``benchmarks/NOTES.md`` entry 38);
+      taken, and the keyframe with its depths stays unless the matches to it ran low. Otherwise the
+      moving part's matches would make a translation, and the depths triangulated from it would carry
+      that translation on. On real clips such views had 25-35% of their matches that close; on rendered
+      hand-held walks, whose distant points fit a rotation best, at most 15% (``bench_odometry.py
+      --real``, ``benchmarks/NOTES.md`` entry 38);
     - else, if a pure rotation explains the matches, only the rotation is taken and the centre holds,
       so a static camera or a pan does not drift. "Explains" means a median misfit below
       ``keyframe_parallax_px`` with ``scale="relative"``, where the two-view pose seeds the depths of
@@ -312,10 +313,11 @@ class Odometry:
             return self._hold(track, keypoints, descriptors)
         track.held = 0
         kf.matches = kf.matches or m.pairs.shape[0]
+        thinned = m.pairs.shape[0] < c["rekey_fraction"] * kf.matches
         moved = m.parallax >= c["keyframe_parallax_px"]
-        rekey = moved or m.pairs.shape[0] < c["rekey_fraction"] * kf.matches
         if moved and m.still >= max(c["min_inliers"], c["still_share"] * m.pairs.shape[0]):
-            return self._rotation_step(track, m.rotation, rekey, keypoints, descriptors)
+            return self._rotation_step(track, m.rotation, thinned, keypoints, descriptors)
+        rekey = moved or thinned
         known = kf.depths[m.pairs[:, 0]]
         if c["scale"] == "relative" and int(torch.isfinite(known).sum()) >= c["min_pnp_points"]:
             if self._pnp_step(track, m, known, rekey, keypoints, descriptors):
