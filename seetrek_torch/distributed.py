@@ -369,6 +369,10 @@ def start_local_ray(**options: Any) -> None:
     Args:
         options: for ``ray.init``, e.g. ``num_cpus=2``.
     """
+    fixed = sorted({"address", "_node_ip_address"} & set(options))
+    if fixed:
+        raise ConfigError(f"start_local_ray: {fixed} cannot be given: it starts a local Ray on {_RAY_LOOPBACK}; "
+                          "to join a cluster, pass preprocess(ray_address=...) or call ray.init yourself")
     if "ray" not in sys.modules:
         os.environ[_RAY_CLUSTER_ENV] = "0"
     ray = _import_ray()

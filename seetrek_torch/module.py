@@ -10,6 +10,7 @@ import torch
 from .analysis import analyze_source
 from .colors import trajectory_colors
 from .config import SeeTrekConfig
+from .cpu import kernel_mode
 from .detection import Detector
 from .drawing import draw_markers
 from .errors import InputError
@@ -40,6 +41,7 @@ class SeeTrek(torch.nn.Module):
         config = config or SeeTrekConfig()
         self.config = config.replace(**overrides) if overrides else config
         c = self.config
+        kernel_mode()  # a bad $SEETREK_CPU_KERNELS fails here, not in the middle of an analysis
         self.preset = load_preset(c.preset)
         self.features = BinaryFeatures(max_keypoints=c.max_features)
         self.detector = Detector(

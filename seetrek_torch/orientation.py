@@ -14,6 +14,8 @@ from torch import Tensor
 
 __all__ = ["Display", "display_of"]
 
+_MIN_SAMPLE_ASPECT = Fraction(1, 8)  # pixel width over height; 1:8 to 8:1 covers every real format
+
 
 @dataclass(frozen=True)
 class Display:
@@ -76,10 +78,16 @@ def display_of(frame: av.VideoFrame, stream: av.video.stream.VideoStream, name: 
     and PyAV's ``frame.rotation`` call it -90, counter-clockwise), as ffmpeg's autorotation
     (``transpose=clock``) and players show it. A matrix that turns by other than quarter turns is shown
     turned by the nearest one, with a warning. The sample aspect ratio is the stream's (FFmpeg's
-    ``av_guess_sample_aspect_ratio``: the container's, else the bitstream's); unknown counts as square.
+    ``av_guess_sample_aspect_ratio``: the container's, else the bitstream's); unknown counts as square,
+    and so, with a warning, does one beyond 1:8 or 8:1, which no real format has (a bogus 255:1 would make
+    a 640-wide frame 163,200 pixels wide).
     """
     side_data = frame.side_data.get(SideDataType.DISPLAYMATRIX)
     sample_aspect = stream.sample_aspect_ratio
+    if sample_aspect and not _MIN_SAMPLE_ASPECT <= sample_aspect <= 1 / _MIN_SAMPLE_ASPECT:
+        warnings.warn(f"{name}: sample aspect ratio {sample_aspect} is implausible; pixels are taken as square",
+                      stacklevel=2)
+        sample_aspect = None
     if not sample_aspect or sample_aspect <= 0:
         sample_aspect = Fraction(1)
     if side_data is None:

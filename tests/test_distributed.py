@@ -223,3 +223,11 @@ def test_batch_command(built_detector, manifest, tmp_path, capsys):
     assert main(["batch", str(manifest), "--out", str(tmp_path), "--keyframes", "4", "--format", "parquet"]) == 0
     assert "0 video(s) processed" in capsys.readouterr().out
     assert main(["batch", str(manifest), "--out", str(tmp_path), "--engine", "local", "--workers", "0"]) == 2
+
+
+def test_start_local_ray_refuses_an_address_of_its_own():
+    from seetrek_torch.distributed import start_local_ray
+
+    for option in ({"address": "auto"}, {"_node_ip_address": "10.0.0.1"}):
+        with pytest.raises(ConfigError, match="cannot be given"):
+            start_local_ray(**option)

@@ -134,6 +134,7 @@ def test_kernel_choice_follows_the_cpu_and_the_switch(monkeypatch):
     from seetrek_torch import cpu
     from seetrek_torch.errors import ConfigError
 
+    monkeypatch.delenv(cpu.KERNELS_ENV, raising=False)  # a --kernels avx2 benchmark run may have set it
     info = cpu.cpu_info()
     native = "amx_bf16" in info.flags or "avx512_bf16" in info.flags
     assert cpu.matcher_dtype() == (torch.bfloat16 if native else torch.float32)

@@ -238,3 +238,14 @@ def test_pipeline_on_a_phone_video_held_upright(built_detector, sample, tmp_path
         residual = (ours[step - 1].T @ ours[step]).T @ (truth[step - 1].T @ truth[step])
         errors.append(math.degrees(math.acos(min(1.0, (float(torch.trace(residual)) - 1) / 2))))
     assert analysis.step_ok.all() and torch.tensor(errors).median() < 0.6, errors
+
+
+def test_an_implausible_sample_aspect_ratio_is_taken_as_square_with_a_warning(frames, tmp_path):
+    """A stored ratio of 20:1 (x264 writes it; 255:1, which it refuses, would make a 640-wide frame 163,200 pixels
+    wide); no real format has beyond 8:1."""
+    path = write_mp4(frames[:2], tmp_path / "bogus.mp4", sample_aspect=Fraction(20, 1))
+    with pytest.warns(UserWarning, match="implausible"):
+        source = open_video(path)
+    with source:
+        assert source.info.size == (HEIGHT, WIDTH)
+        assert source.read([1]).shape == (1, 3, HEIGHT, WIDTH)
