@@ -166,7 +166,7 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
             # the chunk's frames at sampled positions that are multiples of the detection stride
             first = -sampled % config.detection_stride
             picked = frames[first::config.detection_stride]
-            future = detect.submit(_timed, _detected_names, detector, picked) if len(picked) else None
+            future = detect.submit(_timed, detector.class_names, picked) if len(picked) else None
             detections.append((frames.shape[0], first, future))
             sampled += frames.shape[0]
             began = time.perf_counter()
@@ -198,12 +198,6 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
         detection_counts=torch.tensor(detection_counts, dtype=torch.long),
         timings=timer,
     )
-
-
-def _detected_names(detector, frames: torch.Tensor) -> list[list[str]]:
-    """The class name of each detection in each of the ``(B, 3, H, W)`` frames: the class sets, and the
-    detection counts ``selection="authors"`` ranks frames by."""
-    return [[detector.class_name(c) for c in one.classes.tolist()] for one in detector.detect(frames)]
 
 
 def _feature_stage(described, in_thread: bool):
