@@ -21,11 +21,9 @@ $(VENV)/.installed: $(BIN)/python pyproject.toml constraints.txt
 
 # The detector goes where the library looks by default ($SEETREK_CACHE_DIR if the caller set it, else
 # ~/.cache/seetrek_torch), so a plain script run with the venv's python finds it with no variable set.
-$(VENV)/.detector: $(VENV)/.installed seetrek_torch/detector_build.py seetrek_torch/onnx_rewrite.py
-	$(BIN)/seetrek build-detector
-	touch $@
-
-setup: $(VENV)/.detector
+# No stamp: the build returns at once when the file is there, and a stamp would not notice it gone.
+setup: $(VENV)/.installed
+	@$(BIN)/seetrek build-detector
 
 demo: setup
 	$(BIN)/seetrek $(SAMPLE) --out $(DEMO_OUT) --intrinsics examples/data/room_intrinsics.json \

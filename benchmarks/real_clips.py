@@ -224,9 +224,9 @@ def sampled_frames(clip: Clip, interval: int, max_frames: int | None = None) -> 
 
         grey = np.stack([cv2.imread(str(found[index]), cv2.IMREAD_GRAYSCALE) for index in wanted])
         return wanted, torch.from_numpy(grey)[:, None].expand(-1, 3, -1, -1).contiguous()
-    # every frame decoded, in the decoder's order: box.mp4's packets carry pts = dts although the stream has
-    # B-frames, and open_video's sampled scan, which picks frames by timestamp, then returns neighbours
-    # (its frame 4 is frame 3, ...; seetrek_torch/video.py, not this benchmark's to change)
+    # every frame decoded, in the decoder's order, independently of open_video's sampled scan: box.mp4's
+    # packets carry pts = dts although the stream has B-frames (open_video numbers such frames in the
+    # decoder's order too since it learned of them; the clips must not depend on that)
     keep, frames = set(wanted), []
     with open_video(found) as video:
         for indices, chunk in video.iter_sampled(1):

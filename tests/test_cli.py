@@ -69,18 +69,15 @@ def test_a_plain_script_finds_the_detector_that_make_built(walk_video, tmp_path)
     import os
     from pathlib import Path
 
-    from seetrek_torch.detector_build import default_detector_path
-
-    stamp = Path(__file__).resolve().parents[1] / ".venv" / ".detector"
-    if "SEETREK_CACHE_DIR" in os.environ or not stamp.is_file():
-        pytest.skip("not run by make's set-up (SEETREK_CACHE_DIR is set, or make has not built the detector)")
-    # make built it (the file is older than make's stamp), in the place a plain script looks
-    assert default_detector_path().stat().st_mtime <= stamp.stat().st_mtime
+    venv = Path(__file__).resolve().parents[1] / ".venv"
+    if "SEETREK_CACHE_DIR" in os.environ or not (venv / ".installed").is_file():
+        pytest.skip("not run by make's set-up (SEETREK_CACHE_DIR is set, or make has not installed the venv)")
     script = tmp_path / "use.py"
     script.write_text("import sys\nfrom seetrek_torch import SeeTrek\n"
                       "result = SeeTrek(keyframes=2)(sys.argv[1], question='Where?')\n"
                       "print(tuple(result.keyframes.shape))\n")
-    run = subprocess.run([str(stamp.parent / "bin" / "python"), str(script), str(walk_video)], capture_output=True,
-                         text=True, cwd=tmp_path, timeout=300)
+    environment = {key: value for key, value in os.environ.items() if not key.startswith("SEETREK_")}
+    run = subprocess.run([str(venv / "bin" / "python"), str(script), str(walk_video)], capture_output=True,
+                         text=True, cwd=tmp_path, env=environment, timeout=300)
     assert run.returncode == 0, run.stderr
     assert run.stdout.strip() == "(2, 3, 240, 320)"
