@@ -9,11 +9,17 @@ reads decode from the start instead. Where every frame has a pts of its own, PyA
 the frames that are neither sampled nor referenced by others (2-minute walk at N = 4: 2,511 of 3,600
 frames decoded, 5.6 against 6.7 CPU-s). Where a stream with B-frames carries its decode timestamps as pts
 (a muxer bug of real files, OpenCV's sample ``box.mp4`` among them: pts that never decrease in decode
-order on a stream whose decoder reorders frames), the rank of a pts is not the frame's place: the first
-scan of such a file decodes every frame and counts them in the decoder's output order, the order players
-show, reads before it decode from the start, and later scans and reads know each frame by the pts it
-carried in that scan. Scans for odometry (:meth:`VideoSource.iter_sampled_with_grey`) take
-each frame's grey from FFmpeg's luma plane, scaled in C, instead of from its RGB in torch.
+order on a stream whose decoder reorders frames, confirmed where the decoder's first 16 frames come out
+with pts out of order; x264 streams that allow B-frames but used none keep the fast paths), the rank of a
+pts is not the frame's place: the first scan of such a file decodes every frame and counts them in the
+decoder's output order, the order players show, reads before it decode from the start, and later scans
+and reads know each frame by the pts it carried in that scan. So too where the decoder gives pts out of
+order on packets whose pts look right (OpenCV's ``Megamind.avi``, DivX packed B-frames: 1, 2, 3, 5, 4,
+...), found by the first scan, whose first 16 frames are decoded without skipping and checked, or by a
+read, whose frames must come out at consecutive places; there the packets' pts may not be those of the
+frames they label (Megamind's are not), so later scans decode every frame too. Scans for odometry
+(:meth:`VideoSource.iter_sampled_with_grey`) take each frame's grey from FFmpeg's luma plane, scaled in C,
+instead of from its RGB in torch.
 ``reader="decord"`` (the reader of MLLM tooling) trusts the container's frame count and loops forever in
 native code on a frame past the real end (dmlc/decord#373) until a scan has measured the count.
 
@@ -27,7 +33,9 @@ frames of files shown as stored take the same path as ever. decord gets such fil
 ``reader="decord"`` reads them with PyAV (a file decord reads right costs one PyAV frame decode more to
 open). decord's reads by index land on neighbouring frames of streams with B-frames that carry decode
 timestamps as pts, so ``reader="decord"`` reads those with PyAV too (which costs a file with B-frames
-demuxing a packet or two more to open). Tensors are taken as shown.
+demuxing a packet or two more to open, and one whose pts look like decode timestamps decoding its first
+16 frames). decord's reads land a frame off on ``Megamind.avi`` too, which ``reader="decord"`` does not
+look for. Tensors are taken as shown.
 
 Every open, scan and read of a file runs on a watched thread: a decoder that produces no frame (and a demuxer
 no packet) for :func:`decode_timeout` seconds, a stalled network mount or a decoder stuck in a loop, is
@@ -292,7 +300,8 @@ def _decord_unless_turned(path: str, threads: int | None) -> VideoSource:
     scans decode in order, but its reads by index seek by pts and land a frame or two off (frame 37 of
     OpenCV's box.mp4 is its frame 35). Asking PyAV costs, for a stream with B-frames, demuxing on past the
     first frame up to the first pts lower than one before it (the next packet or two; every packet of such
-    a file).
+    a file, and then decoding its first frames to see their pts come out of order: a stream that may
+    reorder but used no B-frame keeps decord).
     """
     try:
         with av.open(path) as container:
@@ -310,6 +319,10 @@ def _decord_unless_turned(path: str, threads: int | None) -> VideoSource:
             later = (packet.pts for packet in packets if packet.size and not packet.is_discard)
             misordered = display.is_plain and first is not None and _pts_in_decode_order(
                 stream.codec_context.has_b_frames, itertools.chain(timestamps, later))
+        if misordered:  # confirmed where the decoder's output reorders them (not where no B-frame was used)
+            with av.open(path) as container:
+                container.streams.video[0].thread_count = 1
+                misordered = _pts_decrease(itertools.islice(container.decode(video=0), _CHECKED_FRAMES))
     except (av.FFmpegError, UnicodeDecodeError, IndexError):  # decord reports what it makes of the file
         display, misordered = Display(), False
     return _DecordVideo(path) if display.is_plain and not misordered else _PyAVVideo(path, threads)
@@ -361,6 +374,11 @@ class _PyAVVideo(VideoSource):
         self._timestamps: list[int | None] | None = None
         self._keyframes: list[bool] | None = None
         self._seeks_land = True  # False once a seek landed past its keyframe (MPEG-TS): reads decode from the start
+        # whether packets' pts are decode timestamps (box.mp4, from _index_packets), and whether scans may skip
+        # frames by their packets' pts: not where a scan saw the decoder's pts out of order on other streams
+        # (Megamind.avi's packed B-frames: its packets' pts are not the frames' they label)
+        self._pts_are_decode_order = False
+        self._skipping_is_safe = True
         with self._open() as container:
             stream = container.streams.video[0]
             rate = stream.average_rate or stream.guessed_rate or stream.base_rate
@@ -473,12 +491,13 @@ class _PyAVVideo(VideoSource):
 
     def _scan(self, interval: int, grey_size: tuple[int, int] | None) -> Iterator[tuple[int, Tensor, Tensor | None]]:
         after = -1  # frames up to this index were yielded already
-        if interval > 1 and self._timestamps_identify_frames():
+        if interval > 1 and self._timestamps_identify_frames() and self._skipping_is_safe:
             after = yield from self._scan_skipping(interval, grey_size)
             if after is None:
                 return
-            warnings.warn(f"{self._path}: a decoded frame's timestamp is not among its packets'; the scan "
-                          f"goes on decoding every frame", stacklevel=3)
+            if self._timestamps_identify_frames():  # else the first frames showed the pts ranks are not places
+                warnings.warn(f"{self._path}: a decoded frame's timestamp is not among its packets'; the scan "
+                              f"goes on decoding every frame", stacklevel=3)
         timestamps, keyframes = [], []
         convert = self._pictures(grey_size)
         with self._open() as container:
@@ -488,6 +507,8 @@ class _PyAVVideo(VideoSource):
                 if index % interval == 0 and index > after:
                     yield index, *convert(frame)
         self._timestamps, self._keyframes = timestamps, keyframes
+        if None not in timestamps and timestamps != sorted(timestamps) and not self._pts_are_decode_order:
+            self._skipping_is_safe = False
         self._set_count(len(timestamps))
 
     def _scan_skipping(self, interval: int,
@@ -497,17 +518,24 @@ class _PyAVVideo(VideoSource):
         N = 4: 3.8 against 4.7 CPU-s). Each frame's index is the place of its pts among ``_timestamps``: the
         rank of its pts, or, after a scan of every frame, its place in that scan (for pts out of order).
 
+        The first :data:`_CHECKED_FRAMES` frames are decoded without skipping and held back until each
+        has come out at the place of its pts: where the decoder's pts are out of order (OpenCV's
+        Megamind.avi, DivX packed B-frames: 1, 2, 3, 5, 4, ...), the rank of a pts is not the frame's place,
+        the timestamps are dropped and -1 is returned (the caller then scans and counts every frame).
+
         Frames skipped on purpose count as decoded. Returns None when done, or the last index yielded
         once a decoded frame carries a pts no packet has (the caller then scans every frame).
         """
         position = {pts: index for index, pts in enumerate(self._timestamps)}
         convert = self._pictures(grey_size)
         last, yielded = -1, -1  # the highest index decoded or skipped on purpose, and yielded
+        held: list[tuple[int, av.VideoFrame]] | None = []  # sampled frames of the checked start; None once checked
+        decoded = 0
 
         def skippable(packet: av.Packet) -> bool:
             nonlocal last
             index = position.get(packet.pts) if packet.size else None
-            if index is None or index % interval == 0 or packet.is_keyframe:
+            if held is not None or index is None or index % interval == 0 or packet.is_keyframe:
                 return False
             last = max(last, index)
             return True
@@ -518,9 +546,24 @@ class _PyAVVideo(VideoSource):
                 if index is None:
                     return yielded
                 last = max(last, index)
-                if index % interval == 0:
+                if held is not None:
+                    if index != decoded:
+                        self._timestamps = [None] * len(self._timestamps)
+                        return -1
+                    decoded += 1
+                    if index % interval == 0:
+                        held.append((index, frame))
+                    if decoded < _CHECKED_FRAMES:
+                        continue
+                    frames, held = held, None
+                    for index, frame in frames:
+                        yield index, *convert(frame)
+                        yielded = index
+                elif index % interval == 0:
                     yield index, *convert(frame)
                     yielded = index
+        for index, frame in held or ():  # a file of fewer frames than are checked
+            yield index, *convert(frame)
         self._set_count(last + 1)
         return None
 
@@ -591,7 +634,13 @@ class _PyAVVideo(VideoSource):
                         return self._read_sequentially(indices, concurrent)
                     decoded = itertools.chain((first,), decoded)
                 for frame in decoded:
-                    current = position.get(frame.pts, current)
+                    place = position.get(frame.pts)
+                    if current >= 0 and place != current + 1:
+                        # each frame after a seek's first is the next one shown; where it is not, the ranks of
+                        # the pts are not the frames' places (Megamind.avi): only counting from the start is sure
+                        self._timestamps = [None] * len(timestamps)
+                        return self._read_sequentially(indices, concurrent)
+                    current = place
                     if current >= target:
                         break
                 if current == target:
@@ -621,13 +670,18 @@ class _PyAVVideo(VideoSource):
             packets = [(packet.pts, bool(packet.is_keyframe)) for packet in _demux(container)
                        if packet.size and not packet.is_discard]
         timestamps = [pts for pts, _ in packets]
-        if _pts_in_decode_order(reorders, timestamps):
-            timestamps = [None] * len(packets)
+        if _pts_in_decode_order(reorders, timestamps) and self._output_pts_decrease():
+            timestamps, self._pts_are_decode_order = [None] * len(packets), True
         elif None not in timestamps:
             packets.sort()  # decode order to presentation order
             timestamps = [pts for pts, _ in packets]
         self._timestamps = timestamps
         self._keyframes = [is_key for _, is_key in packets]
+
+    def _output_pts_decrease(self) -> bool:
+        """Whether the pts of the first :data:`_CHECKED_FRAMES` frames the decoder gives decrease somewhere."""
+        with self._open(one_thread=True) as container:
+            return _pts_decrease(itertools.islice(self._decode(container), _CHECKED_FRAMES))
 
 
 class _DecordVideo(VideoSource):
@@ -776,15 +830,31 @@ def _demux(container: av.container.InputContainer) -> Iterator[av.Packet]:
         yield packet
 
 
+_CHECKED_FRAMES = 16  # frames decoded to see whether their pts come out in order
+
+
+def _pts_decrease(frames: Iterable[av.VideoFrame]) -> bool:
+    """Whether the pts of decoded ``frames`` (those that have one) decrease somewhere."""
+    previous = None
+    for frame in frames:
+        if frame.pts is not None:
+            if previous is not None and frame.pts < previous:
+                return True
+            previous = frame.pts
+    return False
+
+
 def _pts_in_decode_order(reorders: bool, timestamps: Iterable[int | None]) -> bool:
-    """Whether packets' pts (in decode order) are decode timestamps on a stream whose decoder reorders frames.
+    """Whether packets' pts (in decode order) may be decode timestamps on a stream whose decoder reorders frames.
 
     With B-frames (FFmpeg's ``has_b_frames``, which it learns from the stream's parameters or guesses from
     its first frames on opening), frames are shown in another order than they are decoded, so true pts
     decrease somewhere in decode order, within the first group of pictures; pts that never do (all known)
     cannot be the order frames are shown in, but that of their decoding: a muxer bug that real files have
     (OpenCV's box.mp4: FFmpeg shows its frames with the pts 0, 101000, 67000, 134000, 34000, ...). Stops at
-    the first decrease.
+    the first decrease. A stream that may reorder but used no B-frames (x264 with ``bf`` > 0 that chose
+    none: I, P, P, ...) has such pts too, but rightly: callers confirm by decoding the first frames
+    (:func:`_pts_decrease` of the decoder's output, which stays in order there).
     """
     if not reorders:
         return False

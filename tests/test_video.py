@@ -421,3 +421,74 @@ def test_b_frames_with_decode_timestamps_as_pts_come_out_in_the_order_shown(clip
         import decord
         batch = decord.VideoReader(str(path), ctx=decord.cpu(0)).get_batch(wanted).asnumpy()
         assert not torch.equal(torch.from_numpy(batch).permute(0, 3, 1, 2), expected[wanted])
+
+
+def test_a_stream_that_may_reorder_but_used_no_b_frames_keeps_the_fast_paths(frames, tmp_path):
+    # x264 with B-frames allowed (has_b_frames > 0) that chose none: pts that never decrease are right there
+    path = tmp_path / "no_b_frames.mp4"
+    write_video(frames, path, crf=12, options={"bf": "3", "g": "10", "x264-params": "b-bias=-100"})
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        assert stream.codec_context.has_b_frames
+        pts = [packet.pts for packet in container.demux(stream) if packet.size]
+    with av.open(str(path)) as container:
+        types = {int(frame.pict_type) for frame in container.decode(video=0)}
+    assert pts == sorted(pts) and video._pts_in_decode_order(True, pts) and types == {1, 2}  # I and P only
+    expected = decode_packed(path)
+    wanted = [37, 5, 22, 5, 2, 39]
+    with open_video(path) as source:
+        source._index_packets()
+        assert source._timestamps_identify_frames() and source._seekable()
+        assert torch.equal(source.read(wanted), expected[wanted])
+        indices, decoded = scan(source, 4)
+        assert torch.equal(indices, torch.arange(0, NUM_FRAMES, 4)) and torch.equal(decoded, expected[::4])
+    with open_video(path, reader="decord") as source:
+        assert isinstance(source, video._DecordVideo)
+        assert torch.equal(source.read(wanted), expected[wanted])
+
+
+def with_pts_swapped_in_pairs(source, path) -> None:
+    """Remux ``source`` with the pts of the frames shown 3rd and 4th of every 5 swapped: the decoder gives
+    pts out of order (..., 3, 5, 4, ...) on a stream whose packets' pts decrease as with true B-frames,
+    as FFmpeg decodes OpenCV's Megamind.avi (DivX packed B-frames, 1, 2, 3, 5, 4, 6, 8, 7, ...)."""
+    with av.open(str(source)) as original:
+        packets = [packet for packet in original.demux(original.streams.video[0]) if packet.size]
+        shown = sorted(packet.pts for packet in packets)
+        swapped = {pts: pts for pts in shown}
+        for place in range(3, len(shown) - 1, 5):
+            swapped[shown[place]], swapped[shown[place + 1]] = shown[place + 1], shown[place]
+        with av.open(str(path), "w") as remuxed:
+            stream = remuxed.add_stream_from_template(original.streams.video[0])
+            step = shown[1] - shown[0]
+            for packet in packets:  # decode timestamps a frame earlier keep every pts at or past its dts
+                packet.pts, packet.dts = swapped[packet.pts], packet.dts - step
+                packet.stream = stream
+                remuxed.mux(packet)
+
+
+def test_decoder_pts_out_of_order_are_read_and_scanned_in_the_order_shown(clip, frames, tmp_path):
+    path = tmp_path / "swapped.mkv"
+    with_pts_swapped_in_pairs(clip, path)
+    with av.open(str(path)) as container:
+        pts = [packet.pts for packet in container.demux(video=0) if packet.size]
+    with av.open(str(path)) as container:
+        shown = [frame.pts for frame in container.decode(video=0)]
+    assert pts != sorted(pts) and shown != sorted(shown) and len(set(shown)) == NUM_FRAMES
+    assert not video._pts_in_decode_order(True, pts)  # packets' pts look like true ones
+    expected = decode_packed(path)
+    assert torch.equal(expected, decode_packed(clip))
+    wanted = list(range(30))
+    with open_video(path) as source:
+        assert source._timestamps_identify_frames()  # the ranks of the packets' pts, until a read shows them off
+        assert torch.equal(source.read(wanted), expected[wanted])
+        assert not source._timestamps_identify_frames()
+    for first in (4, 1):
+        with open_video(path) as source:
+            for interval in (first, 3, 4):  # the first scan finds the pts out of order and counts every frame
+                with warnings.catch_warnings():
+                    warnings.simplefilter("error")
+                    indices, decoded = scan(source, interval, chunk_size=3)
+                assert torch.equal(indices, torch.arange(0, NUM_FRAMES, interval))
+                assert torch.equal(decoded, expected[::interval]) and source.info.num_frames == NUM_FRAMES
+            assert source._timestamps == shown
+            assert torch.equal(source.read([37, 4, 3, 23, 24, 4]), expected[[37, 4, 3, 23, 24, 4]])
