@@ -29,10 +29,10 @@ from pathlib import Path
 
 import torch
 
-from seetrek_torch import synthetic
-from seetrek_torch.cpu import machine_record
+from seetrek_torch import testing as synthetic
+from seetrek_torch.runtime.cpu import machine_record
 from seetrek_torch.distributed import preprocess, read_records, start_local_ray
-from seetrek_torch.intrinsics import default_intrinsics
+from seetrek_torch.geometry.intrinsics import default_intrinsics
 from sequences import cache_dir
 
 FPS = 30

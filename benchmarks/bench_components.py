@@ -4,7 +4,7 @@
 
 Prints median milliseconds per call, and the CPU with the kernels chosen for it. Inputs are frames of the
 embedded sample video. Matching is timed with both descriptor-product dtypes; the library uses the one
-``seetrek_torch.cpu.matcher_dtype`` picks for this CPU.
+``seetrek_torch.runtime.cpu.matcher_dtype`` picks for this CPU.
 """
 
 from __future__ import annotations
@@ -18,13 +18,13 @@ import json
 
 import torch
 
-from seetrek_torch.cpu import machine_record
-from seetrek_torch.grey import grey_frames
-from seetrek_torch.colors import trajectory_colors
-from seetrek_torch.drawing import draw_markers
-from seetrek_torch.features import BinaryFeatures
-from seetrek_torch.odometry import match_features
-from seetrek_torch.plots import render_bev, render_trajectory_3d
+from seetrek_torch.runtime.cpu import machine_record
+from seetrek_torch.video.grey import grey_frames
+from seetrek_torch.encoding.colors import trajectory_colors
+from seetrek_torch.encoding.markers import draw_markers
+from seetrek_torch.geometry.features import BinaryFeatures
+from seetrek_torch.geometry.matching import match_features
+from seetrek_torch.encoding.plots import render_bev, render_trajectory_3d
 from seetrek_torch.video import open_video
 
 SAMPLE = Path(__file__).resolve().parents[1] / "examples" / "data" / "room.mp4"

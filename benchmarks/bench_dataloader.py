@@ -28,7 +28,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from seetrek_torch import SeeTrek, SeeTrekCollator
-from seetrek_torch.cpu import machine_record
+from seetrek_torch.runtime.cpu import machine_record
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "examples" / "data" / "room.mp4"

@@ -51,11 +51,11 @@ import numpy as np
 import torch
 
 from seetrek_torch import PROFILES, SeeTrekConfig
-from seetrek_torch.analysis import CameraTracker
-from seetrek_torch.cpu import machine_record
-from seetrek_torch.grey import odometry_size
-from seetrek_torch.intrinsics import default_intrinsics
-from seetrek_torch.synthetic import read_tum_trajectory
+from seetrek_torch.pipeline.analysis import CameraTracker
+from seetrek_torch.runtime.cpu import machine_record
+from seetrek_torch.video.grey import odometry_size
+from seetrek_torch.geometry.intrinsics import default_intrinsics
+from seetrek_torch.testing import read_tum_trajectory
 from seetrek_torch.video import open_video
 
 import real_clips

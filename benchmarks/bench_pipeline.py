@@ -35,7 +35,7 @@ JSON keeps every run and the load average around it, the CPU (model, cores, vect
 our jobs chose for it.
 
 ``--kernels avx2`` runs every job with the kernels an AVX2-only CPU gets: ``SEETREK_CPU_KERNELS=avx2`` (our
-choices, :mod:`seetrek_torch.cpu`), ``ATEN_CPU_CAPABILITY=avx2`` (torch's) and ``ONEDNN_MAX_CPU_ISA=AVX2``
+choices, :mod:`seetrek_torch.runtime.cpu`), ``ATEN_CPU_CAPABILITY=avx2`` (torch's) and ``ONEDNN_MAX_CPU_ISA=AVX2``
 (oneDNN's), so that on a CPU with AVX-512 or AMX both paths are measured. onnxruntime has no such switch.
 """
 
@@ -87,7 +87,7 @@ def authors_selection(counts: list[tuple[int, list[str]]], fps: float, max_frame
         Sorted source frame numbers, the richest frame twice when its segment takes it again; with fewer than K
         frames in range, K frames evenly spaced over all detected frames.
     """
-    from seetrek_torch.selection import authors_balanced_topk
+    from seetrek_torch.semantics.selection import authors_balanced_topk
 
     end = min(round(1e9 * fps), max_frame)
     chosen = authors_balanced_topk([frozenset(names) for _, names in counts], [len(names) for _, names in counts],
@@ -189,7 +189,7 @@ def job_reference(spec: dict[str, Any]) -> dict[str, Any]:
 
 def reference_keyframes(result: dict[str, Any], keyframes: int) -> None:
     """Their selection on a reference job's detections, timed as the job's ``selection`` stage. It runs here, not
-    in the job: its home is seetrek_torch.selection, and importing seetrek_torch there would add ~2 s and ~40 MB
+    in the job: its home is seetrek_torch.semantics.selection, and importing seetrek_torch there would add ~2 s and ~40 MB
     that their tool does not spend."""
     counts = [(frame, names) for frame, names in result["detections"]]
     began = time.perf_counter()
@@ -250,7 +250,7 @@ def job_decode(spec: dict[str, Any]) -> dict[str, Any]:
 def job_scan(spec: dict[str, Any]) -> dict[str, Any]:
     """Our streaming scan, as the analysis reads the video: RGB, and grey at the odometry size."""
     from seetrek_torch import SeeTrekConfig
-    from seetrek_torch.grey import odometry_size
+    from seetrek_torch.video.grey import odometry_size
     from seetrek_torch.video import open_video
 
     config = SeeTrekConfig().replace(**spec["overrides"])
@@ -273,8 +273,8 @@ def job_detector(spec: dict[str, Any]) -> dict[str, Any]:
     import torch
 
     from seetrek_torch import SeeTrekConfig
-    from seetrek_torch.detection import Detector
-    from seetrek_torch.pipeline import available_cores
+    from seetrek_torch.semantics.detector import Detector
+    from seetrek_torch.runtime.threads import available_cores
     from seetrek_torch.video import open_video
 
     config = SeeTrekConfig().replace(**spec["overrides"])
@@ -339,7 +339,7 @@ def worker(kind: str, spec: dict[str, Any], out: Path) -> int:
     result = JOBS[kind](spec)
     result.update(peak_rss_mb=_peak_rss_mb(), load_before=load, load_after=os.getloadavg()[0])
     if "seetrek_torch" in sys.modules:  # the reference's job does not import the library (2 s, 43 MB)
-        from seetrek_torch.cpu import kernel_choices
+        from seetrek_torch.runtime.cpu import kernel_choices
 
         result["kernels"] = kernel_choices()
     out.write_text(json.dumps(result))
@@ -381,7 +381,7 @@ def prepare_video(args: argparse.Namespace) -> dict[str, Any]:
 def build_jobs(args: argparse.Namespace, video: str) -> dict[str, tuple[str, dict[str, Any]]]:
     """Job name -> (kind, spec)."""
     from seetrek_torch import SeeTrekConfig
-    from seetrek_torch.detector_build import _source_weights
+    from seetrek_torch.semantics.detector_build import _source_weights
 
     paper, fast = SeeTrekConfig(), SeeTrekConfig().replace(**args.fast_overrides)
     jobs: dict[str, tuple[str, dict[str, Any]]] = {}
@@ -443,7 +443,7 @@ def summarize(runs: list[dict[str, Any]]) -> dict[str, Any]:
 def explain_agreement(results: dict[str, Any], tolerance: int, keyframes: int) -> dict[str, Any]:
     """Where keyframe disagreement comes from: the detectors (class sets frame by frame) or the selection rules
     (our Balanced-TopK run on the reference's detections)."""
-    from seetrek_torch.selection import balanced_topk
+    from seetrek_torch.semantics.selection import balanced_topk
 
     ref = results["reference"]
     theirs = {frame: set(names) for frame, names in ref["detections"]}
@@ -561,15 +561,15 @@ def source_state() -> dict[str, str]:
     library may be edited while a long run goes on."""
     root = HERE.parent
     digest = hashlib.sha256()
-    for path in sorted((root / "seetrek_torch").glob("*.py")):
-        digest.update(path.name.encode() + b"\0" + path.read_bytes())
+    for path in sorted((root / "seetrek_torch").rglob("*.py")):
+        digest.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
     head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True)
     return {"commit": head.stdout.strip() or "unknown", "sources_sha256": digest.hexdigest()[:16]}
 
 
 def _machine(kernels: str) -> dict[str, Any]:
     """The CPU and the kernel choices of our library under ``--kernels`` (as the jobs saw them)."""
-    from seetrek_torch.cpu import cpu_info
+    from seetrek_torch.runtime.cpu import cpu_info
 
     return {"cpu": cpu_info().to_dict(), "kernels_requested": kernels, "environment": KERNEL_ENVIRONMENTS[kernels]}
 
@@ -581,7 +581,7 @@ def _versions() -> dict[str, str]:
             found[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             found[name] = "missing"
-    from seetrek_torch.detector_build import default_detector_path
+    from seetrek_torch.semantics.detector_build import default_detector_path
 
     found["detector"] = default_detector_path().name  # its name carries the graph revision
     return found

@@ -45,7 +45,7 @@ def render_walk(minutes: float, size: tuple[int, int], cache: Path | None) -> st
 def detect_all(video: str, sizes: list[int]) -> dict[str, Any]:
     """Every 4th frame's detected class names (one per detection) at each detector size, and the ms per frame."""
     from seetrek_torch import SeeTrekConfig
-    from seetrek_torch.detection import Detector
+    from seetrek_torch.semantics.detector import Detector
     from seetrek_torch.video import open_video
 
     config = SeeTrekConfig()
@@ -67,7 +67,7 @@ def detect_all(video: str, sizes: list[int]) -> dict[str, Any]:
 
 def balanced(frames: list[int], names: list[list[str]], interval: int) -> list[int]:
     """Our Balanced-TopK over the frames that are multiples of ``interval``, as source frame numbers."""
-    from seetrek_torch.selection import balanced_topk
+    from seetrek_torch.semantics.selection import balanced_topk
 
     kept = [i for i, frame in enumerate(frames) if frame % interval == 0]
     chosen = balanced_topk([frozenset(names[i]) for i in kept], KEYFRAMES)
@@ -77,7 +77,7 @@ def balanced(frames: list[int], names: list[list[str]], interval: int) -> list[i
 def authors(frames: list[int], names: list[list[str]], interval: int) -> list[int]:
     """The authors' rule over the frames that are multiples of ``interval``, as source frame numbers (their
     richest frame twice when they take it twice)."""
-    from seetrek_torch.selection import authors_balanced_topk
+    from seetrek_torch.semantics.selection import authors_balanced_topk
 
     kept = [i for i, frame in enumerate(frames) if frame % interval == 0]
     chosen = authors_balanced_topk([frozenset(names[i]) for i in kept], [len(names[i]) for i in kept], KEYFRAMES)
@@ -186,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{Path(video).name}: {args.minutes:g} min at {args.size[1]}x{args.size[0]}, {len(found['frames'])} frames "
           f"sampled (every {min(INTERVALS)}th), K = {KEYFRAMES}, one thread per detector")
     print(table(compared))
-    from seetrek_torch.cpu import machine_record
+    from seetrek_torch.runtime.cpu import machine_record
 
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps({"video": video, "minutes": args.minutes, "size": list(args.size),

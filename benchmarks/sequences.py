@@ -24,9 +24,9 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation, Slerp
 
-from seetrek_torch import synthetic
-from seetrek_torch.intrinsics import default_intrinsics
-from seetrek_torch.synthetic import (ROOM_MAX, ROOM_MIN, pan_path, read_tum_trajectory, render_room, smooth_path,
+from seetrek_torch import testing as synthetic
+from seetrek_torch.geometry.intrinsics import default_intrinsics
+from seetrek_torch.testing import (ROOM_MAX, ROOM_MIN, pan_path, read_tum_trajectory, render_room, smooth_path,
                                      static_path)
 
 __all__ = ["Sequence", "SEQUENCES", "SMOKE_SEQUENCES", "Render", "cache_dir", "camera_path", "place_in_room", "render"]
@@ -186,7 +186,9 @@ class Render:
 
 
 def _renderer_hash() -> str:
-    return hashlib.sha256(inspect.getsource(synthetic).encode()).hexdigest()[:16]
+    """Of the code that makes a render: the room, the camera paths and the video writer."""
+    sources = (inspect.getsource(module) for module in (synthetic.room, synthetic.camera_paths, synthetic.files))
+    return hashlib.sha256("".join(sources).encode()).hexdigest()[:16]
 
 
 def render(sequence: Sequence, num_frames: int | None = None, size: tuple[int, int] = (480, 640),

@@ -3,7 +3,7 @@
 Outputs, next to this script in ``data/``:
 
 - ``room.mp4``: 640x480, 30 fps, 600 frames (20 s) of a hand-held walk around the synthetic room
-  (:func:`seetrek_torch.synthetic.smooth_path`), H.264 at CRF 23 with a keyframe every 2 s.
+  (:func:`seetrek_torch.testing.smooth_path`), H.264 at CRF 23 with a keyframe every 2 s.
 - ``room_groundtruth.txt``: the camera-to-world poses in TUM format (``t tx ty tz qx qy qz qw``).
 - ``room_intrinsics.json``: ``{"fx", "fy", "cx", "cy"}`` in pixels: a 60 degree horizontal field of
   view, ``fx = fy = 0.5 W / tan(30 deg)``, and the principal point at the image centre ``(W/2, H/2)``.
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 
-from seetrek_torch.synthetic import render_room, smooth_path, write_tum_trajectory, write_video
+from seetrek_torch.testing import render_room, smooth_path, write_tum_trajectory, write_video
 
 HEIGHT, WIDTH = 480, 640
 FPS = 30

@@ -18,7 +18,7 @@ from transformers import AutoModelForImageTextToText
 
 from seetrek_torch import SeeTrek
 from seetrek_torch.hf import SeeTrekProcessor, preset_for_processor
-from seetrek_torch.presets import config_from_preset
+from seetrek_torch.encoding.presets import config_from_preset
 
 
 def main(argv: Optional[Sequence[str]] = None) -> str:

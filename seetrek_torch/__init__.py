@@ -12,8 +12,8 @@ from .errors import (
     SeeTrekError,
     VideoReadError,
 )
-from .module import SeeTrek, analyze_video
-from .results import SeeTrekResult, VideoAnalysis
+from .pipeline.module import SeeTrek, analyze_video
+from .pipeline.results import SeeTrekResult, VideoAnalysis
 
 __all__ = [
     "SeeTrek",

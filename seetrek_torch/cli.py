@@ -13,7 +13,7 @@ import torch.nn.functional as F
 
 from .config import PROFILES, SELECTION_METHODS, SeeTrekConfig
 from .errors import SeeTrekError
-from .png import write_png
+from .encoding.png import write_png
 
 __all__ = ["main", "write_outputs", "contact_sheet"]
 
@@ -92,7 +92,7 @@ def _run(argv: Sequence[str]) -> int:
     parser.add_argument("--question", default=None, help="question appended to the prompt")
     args = parser.parse_args(argv)
 
-    from .module import SeeTrek
+    from .pipeline.module import SeeTrek
 
     try:
         model = SeeTrek(**_settings(args), show_progress=True)
@@ -149,7 +149,7 @@ def _build_detector(argv: Sequence[str]) -> int:
     parser = argparse.ArgumentParser(prog="seetrek build-detector", description="Export the default YOLO26n to ONNX once.")
     parser.add_argument("--force", action="store_true", help="rebuild even if the model exists")
     args = parser.parse_args(argv)
-    from .detector_build import build_detector
+    from .semantics.detector_build import build_detector
 
     try:
         path = build_detector(force=args.force)

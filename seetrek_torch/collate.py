@@ -10,13 +10,13 @@ from typing import Any, Optional, Sequence
 
 import torch
 
-from . import fork_safety  # noqa: F401  (workers forked after a PyAV read must not inherit its scaler)
-from .cache import AnalysisCache, encode_cached
+from .runtime import fork_safety  # noqa: F401  (workers forked after a PyAV read must not inherit its scaler)
+from .pipeline.cache import AnalysisCache, encode_cached
 from .errors import ConfigError, DetectorError, InputError, ItemError
-from .module import SeeTrek
-from .resize import fit_long_side
+from .pipeline.module import SeeTrek
+from .encoding.resize import fit_long_side
 from .video import open_video
-from .pipeline import available_cores
+from .runtime.threads import available_cores
 
 __all__ = ["SeeTrekCollator", "ResultBatch", "BatchInfo", "SkippedItem", "UniformFrames", "uniform_frames", "ON_ERROR"]
 
@@ -156,7 +156,7 @@ class SeeTrekCollator:
               video or its bounds, no markers or plots, the question alone as text) and list it in
               ``batch.info.fallbacks``; when even those frames cannot be read (a missing or corrupt
               file) raise ItemError, as ``"raise"`` does.
-        cache_dir: keep each video's analysis in an :class:`~seetrek_torch.cache.AnalysisCache`
+        cache_dir: keep each video's analysis in an :class:`~seetrek_torch.pipeline.cache.AnalysisCache`
             there, so the other questions about a video only select, draw and plot.
         labels: with a processor and answers: True appends each answer as the assistant turn and
             returns ``labels`` (the answer tokens, -100 elsewhere); False leaves the prompts open for
@@ -172,7 +172,7 @@ class SeeTrekCollator:
         if worker_threads is not None and (not isinstance(worker_threads, int) or worker_threads < 1):
             raise ConfigError(f"worker_threads must be None or an int >= 1, got {worker_threads!r}")
         if processor is not None:
-            from .hf import SeeTrekProcessor  # transformers is needed only with a processor
+            from .hf.processor import SeeTrekProcessor  # transformers is needed only with a processor
 
             if not isinstance(processor, SeeTrekProcessor):
                 processor = SeeTrekProcessor(processor, seetrek=seetrek)

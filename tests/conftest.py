@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from seetrek_torch.detector_build import build_detector
+from seetrek_torch.semantics.detector_build import build_detector
 
 # Tests may talk to loopback only. Ray reads this variable once, when ray is first imported, and pytest imports
 # this file before any test module (and whatever those import): set here, Ray takes 127.0.0.1 as this node's
@@ -28,8 +28,8 @@ def built_detector() -> Path:
 @pytest.fixture(scope="session")
 def walk_video(tmp_path_factory) -> Path:
     """A 3-second hand-held walk through the rendered room, 320x240 at 30 fps, as an mp4 file."""
-    from seetrek_torch.intrinsics import default_intrinsics
-    from seetrek_torch.synthetic import render_room, smooth_path, write_video
+    from seetrek_torch.geometry.intrinsics import default_intrinsics
+    from seetrek_torch.testing import render_room, smooth_path, write_video
 
     rotations, centers = smooth_path(900)
     size = (240, 320)
@@ -49,8 +49,8 @@ def corrupt_video(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def short_videos(tmp_path_factory) -> list[Path]:
     """Two 1.6-second walks through two parts of the rendered room, 160x120 at 30 fps, as mp4 files."""
-    from seetrek_torch.intrinsics import default_intrinsics
-    from seetrek_torch.synthetic import render_room, smooth_path, write_video
+    from seetrek_torch.geometry.intrinsics import default_intrinsics
+    from seetrek_torch.testing import render_room, smooth_path, write_video
 
     rotations, centers = smooth_path(900)
     size = (120, 160)
@@ -72,8 +72,8 @@ def analysis_cache_dir(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def room_frames() -> torch.Tensor:
     """A 2-second walk through the rendered room, 160x120 at 30 fps, as uint8 (60, 3, 120, 160) frames."""
-    from seetrek_torch.intrinsics import default_intrinsics
-    from seetrek_torch.synthetic import render_room, smooth_path
+    from seetrek_torch.geometry.intrinsics import default_intrinsics
+    from seetrek_torch.testing import render_room, smooth_path
 
     rotations, centers = smooth_path(900)
     size = (120, 160)

@@ -1,10 +1,10 @@
-"""glibc malloc tuning (seetrek_torch.allocator)."""
+"""glibc malloc tuning (seetrek_torch.runtime.allocator)."""
 
 import platform
 
 import pytest
 
-from seetrek_torch.allocator import ARENAS_ENV, limit_malloc_arenas, release_free_memory
+from seetrek_torch.runtime.allocator import ARENAS_ENV, limit_malloc_arenas, release_free_memory
 from seetrek_torch.errors import InputError
 
 GLIBC = platform.libc_ver()[0] == "glibc"

@@ -8,9 +8,9 @@ import torch
 from torch.utils.data import DataLoader
 
 from seetrek_torch import DetectorError, InputError, ItemError, SeeTrek, SeeTrekCollator, SeeTrekResult
-from seetrek_torch.cache import AnalysisCache, content_hash, encode_cached
+from seetrek_torch.pipeline.cache import AnalysisCache, content_hash, encode_cached
 from seetrek_torch.collate import ResultBatch, UniformFrames
-from seetrek_torch.presets import config_from_preset
+from seetrek_torch.encoding.presets import config_from_preset
 
 SETTINGS = dict(keyframes=4, detector_size=320)
 
@@ -180,7 +180,7 @@ def test_forked_processes_decode_after_the_parent_did(short_videos):
     """PyAV's per-thread scaler is not inherited through fork, where its threads would be missing."""
     import multiprocessing
 
-    import seetrek_torch.fork_safety  # noqa: F401
+    import seetrek_torch.runtime.fork_safety  # noqa: F401
 
     assert _decode_all(short_videos[0]) == 48
     with multiprocessing.get_context("fork").Pool(1) as pool:

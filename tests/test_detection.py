@@ -14,15 +14,11 @@ import skimage.io
 import torch
 import torch.nn.functional as F
 
-from seetrek_torch import detector_build
-from seetrek_torch.detection import (
-    Detector,
-    class_names_from_metadata,
-    decode_predictions,
-    letterbox,
-    unletterbox_boxes,
-)
-from seetrek_torch.detector_build import build_detector, resolve_detector
+from seetrek_torch.semantics import detector_build
+from seetrek_torch.semantics.detector import Detector, class_names_from_metadata
+from seetrek_torch.semantics.letterbox import letterbox, unletterbox_boxes
+from seetrek_torch.semantics.yolo_outputs import decode_predictions
+from seetrek_torch.semantics.detector_build import build_detector, resolve_detector
 from seetrek_torch.errors import DetectorError, DetectorMissingError, InputError
 
 ASSETS = Path(importlib.util.find_spec("ultralytics").submodule_search_locations[0]) / "assets"
@@ -319,7 +315,7 @@ def test_batched_nms_equals_torchvision_and_the_detector_needs_no_torchvision():
 
     import torchvision
 
-    from seetrek_torch.detection import batched_nms
+    from seetrek_torch.semantics.yolo_outputs import batched_nms
 
     g = torch.Generator().manual_seed(0)
     for _ in range(100):

@@ -13,7 +13,7 @@ import torch
 from seetrek_torch import ConfigError, InputError, SeeTrek, VideoAnalysis
 from seetrek_torch.cli import main
 from seetrek_torch.distributed import preprocess, read_manifest, read_records, start_local_ray
-from seetrek_torch.synthetic import write_video
+from seetrek_torch.testing import write_video
 
 INTRINSICS = [140.0, 140.0, 80.0, 60.0]
 
@@ -98,9 +98,10 @@ def test_the_ray_engine_starts_ray_on_loopback_itself(built_detector, corrupt_vi
     script.write_text(f"""
 import json
 from seetrek_torch import distributed
+from seetrek_torch.distributed import ray_engine
 
 seen = {{}}
-start = distributed.start_local_ray
+start = ray_engine.start_local_ray
 
 def observed(**options):
     start(**options)
@@ -108,7 +109,7 @@ def observed(**options):
     seen["nodes"] = sorted(node["NodeManagerAddress"] for node in ray.nodes())
     seen["gcs"] = ray.get_runtime_context().gcs_address.rsplit(":", 1)[0]
 
-distributed.start_local_ray = observed
+ray_engine.start_local_ray = observed  # where the engine looks it up
 if __name__ == "__main__":
     summary = distributed.preprocess([{str(corrupt_video)!r}], {str(tmp_path / "out")!r}, engine="ray", keyframes=4)
     print(json.dumps({{**seen, "failed": len(summary.failed)}}))

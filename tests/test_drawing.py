@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from seetrek_torch.colors import trajectory_colors, viridis
-from seetrek_torch.drawing import draw_markers, marker_geometry, text_mask
+from seetrek_torch.encoding.colors import trajectory_colors, viridis
+from seetrek_torch.encoding.markers import draw_markers, marker_geometry, text_mask
 from seetrek_torch.errors import InputError
 
 
@@ -57,7 +57,7 @@ def test_marker_radius_follows_the_preset_setting(tmp_path):
     import json
 
     from seetrek_torch.errors import ConfigError
-    from seetrek_torch.presets import load_preset
+    from seetrek_torch.encoding.presets import load_preset
 
     frames = torch.zeros(1, 3, 200, 300, dtype=torch.uint8)
     colour = torch.tensor([[1.0, 0.0, 0.0]])

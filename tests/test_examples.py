@@ -11,7 +11,7 @@ pytest.importorskip("transformers")
 from tiny_hf import build  # noqa: E402
 from seetrek_torch import SeeTrek  # noqa: E402
 from seetrek_torch.hf import SeeTrekProcessor  # noqa: E402
-from seetrek_torch.presets import config_from_preset  # noqa: E402
+from seetrek_torch.encoding.presets import config_from_preset  # noqa: E402
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 

@@ -14,7 +14,7 @@ from tiny_hf import FAMILIES, build, make_tokenizer, placeholder_count, placehol
 from seetrek_torch import SeeTrek  # noqa: E402
 from seetrek_torch.errors import ConfigError, InputError, MissingDependencyError  # noqa: E402
 from seetrek_torch.hf import SeeTrekProcessor, answer_labels, build_messages, preset_for_processor  # noqa: E402
-from seetrek_torch.presets import config_from_preset, load_preset  # noqa: E402
+from seetrek_torch.encoding.presets import config_from_preset, load_preset  # noqa: E402
 
 QUESTIONS = ["How many chairs are in the room?", "What is the distance between the sofa and the table?"]
 # small test settings: K=4 as in the tests of the pipeline, the detector at 320 for 160x120 frames
@@ -179,14 +179,15 @@ def test_messages_put_images_before_the_text(results):
 
 def test_importing_without_transformers_says_what_to_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "transformers", None)
-    monkeypatch.delitem(sys.modules, "seetrek_torch.hf")
+    for name in [name for name in sys.modules if name == "seetrek_torch.hf" or name.startswith("seetrek_torch.hf.")]:
+        monkeypatch.delitem(sys.modules, name)
     with pytest.raises(MissingDependencyError, match=r"seetrek_torch\[hf\]"):
         importlib.import_module("seetrek_torch.hf")
 
 
 def test_presets_ship_validate_and_size_the_images(built_detector, short_videos, analysis_cache_dir, tmp_path):
-    from seetrek_torch.cache import AnalysisCache, encode_cached
-    from seetrek_torch.presets import available_presets
+    from seetrek_torch.pipeline.cache import AnalysisCache, encode_cached
+    from seetrek_torch.encoding.presets import available_presets
 
     assert set(FAMILIES) | {"default"} <= set(available_presets())
     for name in available_presets():

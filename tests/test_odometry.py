@@ -5,9 +5,10 @@ import math
 import pytest
 import torch
 
-from seetrek_torch.grey import grey_frames
-from seetrek_torch.features import BinaryFeatures, _interior_response, detect_corners, harris_response
-from seetrek_torch.odometry import Odometry, StepStatus, match_features
+from seetrek_torch.video.grey import grey_frames
+from seetrek_torch.geometry.features import BinaryFeatures, _interior_response, detect_corners, harris_response
+from seetrek_torch.geometry.matching import match_features
+from seetrek_torch.geometry.odometry import Odometry, StepStatus
 
 skdata = pytest.importorskip("skimage.data")
 
@@ -72,8 +73,8 @@ def test_motorcycle_stereo_pair(features):
     assert abs(float(center.norm()) - 1.0) < 1e-6  # unit-length step (scale="unit")
 
 
-synthetic = pytest.importorskip("seetrek_torch.synthetic")
-from seetrek_torch.intrinsics import default_intrinsics  # noqa: E402
+synthetic = pytest.importorskip("seetrek_torch.testing")
+from seetrek_torch.geometry.intrinsics import default_intrinsics  # noqa: E402
 
 SIZE = (480, 640)
 
@@ -118,20 +119,20 @@ def test_rendered_hand_held_sequence(features):
 
 def test_matcher_dtypes_give_the_same_poses(features, monkeypatch):
     """The per-CPU choice of the descriptor product's dtype changes time only: same statuses, same poses."""
-    import seetrek_torch.odometry as odometry
+    import seetrek_torch.geometry.matching as matching
 
     rotations, centers = synthetic.smooth_path(900)
     rotations, centers = rotations[:96:4], centers[:96:4]
     runs = []
     for dtype in (torch.bfloat16, torch.float32):
-        monkeypatch.setattr(odometry, "matcher_dtype", lambda dtype=dtype: dtype)
+        monkeypatch.setattr(matching, "matcher_dtype", lambda dtype=dtype: dtype)
         runs.append(run_odometry(features, rotations, centers))
     (r1, c1, s1), (r2, c2, s2) = runs
     assert s1 == s2 and torch.equal(r1, r2) and torch.equal(c1, c2)
 
 
 def test_kernel_choice_follows_the_cpu_and_the_switch(monkeypatch):
-    from seetrek_torch import cpu
+    from seetrek_torch.runtime import cpu
     from seetrek_torch.errors import ConfigError
 
     monkeypatch.delenv(cpu.KERNELS_ENV, raising=False)  # a --kernels avx2 benchmark run may have set it
@@ -261,7 +262,7 @@ def worst_step_direction_deg(est_c: torch.Tensor, gt_c: torch.Tensor) -> float:
 
 
 def test_essential_rival_is_close_on_a_plane_and_far_behind_in_depth():
-    from seetrek_torch.epipolar import essential_ransac, translation_axes
+    from seetrek_torch.geometry.epipolar import essential_ransac, translation_axes
 
     g = torch.Generator().manual_seed(1)
     motion = torch.tensor([0.3, 0.0, 0.05], dtype=torch.float64)

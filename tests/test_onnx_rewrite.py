@@ -6,8 +6,8 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from seetrek_torch import onnx_rewrite
-from seetrek_torch.onnx_rewrite import find_channel_splits, rewrite_exactly, split_convolutions
+from seetrek_torch.semantics import onnx_rewrite
+from seetrek_torch.semantics.onnx_rewrite import find_channel_splits, rewrite_exactly, split_convolutions
 
 SIZES = ((32, 48), (64, 32))
 
@@ -119,7 +119,7 @@ def test_the_built_detector_has_its_exact_channel_splits_rewritten(built_detecto
 
 
 def test_a_failed_rewrite_keeps_the_plain_export_with_a_warning(tmp_path, monkeypatch):
-    from seetrek_torch import detector_build
+    from seetrek_torch.semantics import detector_build
 
     def broken(source, target):
         raise RuntimeError("no rewrite today")

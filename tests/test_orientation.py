@@ -18,10 +18,11 @@ import pytest
 import torch
 
 from conftest import SAMPLE
-from seetrek_torch import SeeTrek, video
-from seetrek_torch.grey import grey_frames
-from seetrek_torch.synthetic import read_tum_trajectory
+from seetrek_torch import SeeTrek
+from seetrek_torch.video.grey import grey_frames
+from seetrek_torch.testing import read_tum_trajectory
 from seetrek_torch.video import open_video
+from seetrek_torch.video.decord_reader import DecordVideo
 
 NUM_FRAMES, HEIGHT, WIDTH = 12, 72, 96  # as stored
 ONE = 1 << 16  # 1.0 in the display matrix's 16.16 fixed point
@@ -196,7 +197,7 @@ def test_files_shown_as_stored_keep_their_path(frames, tmp_path, reader):
     with open_video(path, reader=reader) as source:
         assert source.info.size == (HEIGHT, WIDTH)
         if reader == "decord":
-            assert isinstance(source, video._DecordVideo)
+            assert isinstance(source, DecordVideo)
         else:
             assert source._display is None and source._stretched_size == (HEIGHT, WIDTH)
 

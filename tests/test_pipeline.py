@@ -9,10 +9,10 @@ import torch
 
 from conftest import SAMPLE
 from seetrek_torch import InputError, SeeTrek, SeeTrekResult, VideoAnalysis, VideoReadError, analyze_video
-from seetrek_torch.colors import trajectory_colors
-from seetrek_torch.drawing import marker_geometry
-from seetrek_torch.selection import select_keyframes, valid_mask
-from seetrek_torch.synthetic import read_tum_trajectory
+from seetrek_torch.encoding.colors import trajectory_colors
+from seetrek_torch.encoding.markers import marker_geometry
+from seetrek_torch.semantics.selection import select_keyframes, valid_mask
+from seetrek_torch.testing import read_tum_trajectory
 
 INTRINSICS = json.loads((SAMPLE.parent / "room_intrinsics.json").read_text())
 
@@ -107,7 +107,7 @@ def test_feature_thread_gives_the_same_analysis(sample_result):
 def test_an_analysis_that_fails_midway_leaves_autograd_as_it_was(built_detector, monkeypatch, feature_thread):
     """A stage that raises must not leave inference mode on in the caller's thread (a training loop's
     next forward pass would then build no graph)."""
-    from seetrek_torch.odometry import Odometry
+    from seetrek_torch.geometry.odometry import Odometry
 
     update, calls = Odometry.update, []
 

@@ -1,4 +1,4 @@
-"""Gauss-Newton pose polish (seetrek_torch.pose_refinement) and the descriptor lookup at the image border."""
+"""Gauss-Newton pose polish (seetrek_torch.geometry.pose_refinement) and the descriptor lookup at the image border."""
 
 import math
 
@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from seetrek_torch.features import brief_pattern, describe, rotated_patterns
-from seetrek_torch.epipolar import nearest_rotation
-from seetrek_torch.pose_refinement import _median, _rodrigues, refine_pnp, refine_pose, sampson_inliers
+from seetrek_torch.geometry.features import brief_pattern, describe, rotated_patterns
+from seetrek_torch.geometry.epipolar import nearest_rotation
+from seetrek_torch.geometry.pose_refinement import _median, _rodrigues, refine_pnp, refine_pose, sampson_inliers
 
 
 def _rotation(x: float, y: float, z: float) -> torch.Tensor:

@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from seetrek_torch.errors import ConfigError, InputError
-from seetrek_torch.presets import available_presets, load_preset
-from seetrek_torch.prompt import build_prompt, normalized_points
-from seetrek_torch.results import SeeTrekResult, VideoAnalysis
+from seetrek_torch.encoding.presets import available_presets, load_preset
+from seetrek_torch.encoding.prompt import build_prompt, normalized_points
+from seetrek_torch.pipeline.results import SeeTrekResult, VideoAnalysis
 
 
 def analysis(m=6):

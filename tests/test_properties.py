@@ -11,7 +11,7 @@ from hypothesis.extra.numpy import arrays
 
 from seetrek_torch import InputError, SeeTrekResult, VideoAnalysis
 from seetrek_torch.config import SELECTION_METHODS
-from seetrek_torch.selection import select_keyframes, valid_mask
+from seetrek_torch.semantics.selection import select_keyframes, valid_mask
 
 CLASSES = ("person", "chair", "couch", "tv", "bed", "cat", "sink", "book")
 class_sets = st.lists(st.frozensets(st.sampled_from(CLASSES)), min_size=1, max_size=60)

@@ -19,12 +19,12 @@ import torch
 import torch.nn.functional as F
 
 from seetrek_torch import SeeTrek, SeeTrekCollator, VideoAnalysis, VideoReadError
-from seetrek_torch import video as video_module
-from seetrek_torch.cache import AnalysisCache
+from seetrek_torch.pipeline.cache import AnalysisCache
 from seetrek_torch.distributed import preprocess, read_records
-from seetrek_torch.intrinsics import default_intrinsics
-from seetrek_torch.synthetic import pan_path, render_room, smooth_path, static_path, write_video
+from seetrek_torch.geometry.intrinsics import default_intrinsics
+from seetrek_torch.testing import pan_path, render_room, smooth_path, static_path, write_video
 from seetrek_torch.video import DECODE_TIMEOUT_ENV, open_video, stalled_decoders
+from seetrek_torch.video.pyav_reader import PyAVVideo
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE = (120, 160)
@@ -211,7 +211,7 @@ def test_more_keyframes_than_frames(built_detector, corpus):
 def stalling_decoder(monkeypatch):
     """PyAV decoding of files named ``stall*`` stops for good after 5 frames; released at teardown."""
     release = threading.Event()
-    decode = video_module._PyAVVideo._decode
+    decode = PyAVVideo._decode
 
     def stalling(self, container, *args):
         for number, frame in enumerate(decode(self, container, *args)):
@@ -219,7 +219,7 @@ def stalling_decoder(monkeypatch):
                 release.wait()
             yield frame
 
-    monkeypatch.setattr(video_module._PyAVVideo, "_decode", stalling)
+    monkeypatch.setattr(PyAVVideo, "_decode", stalling)
     # 3 s, not less: on a loaded machine a healthy worker's first frame (decoder open, detector session)
     # can take over a second, and the healthy video must not be abandoned with the stalled one
     monkeypatch.setenv(DECODE_TIMEOUT_ENV, "3")
@@ -285,7 +285,7 @@ if __name__ == "__main__":
 """
 
 KILL_IN_CACHE_WRITE = """
-import seetrek_torch.records as atomic_writes  # the cache writes its entries through records.write_atomically
+import seetrek_torch.runtime.files as atomic_writes  # the cache writes its entries through write_atomically
 
 class KillingOs:
     '''The atomic writer's os: its first rename (an entry written, not yet in place) kills the worker.'''
@@ -302,8 +302,8 @@ atomic_writes.os = KillingOs()
 """
 
 STALL = """
-import seetrek_torch.video as video
-decode = video._PyAVVideo._decode
+from seetrek_torch.video.pyav_reader import PyAVVideo
+decode = PyAVVideo._decode
 
 def stalling(self, container, *args):
     for number, frame in enumerate(decode(self, container, *args)):
@@ -311,7 +311,7 @@ def stalling(self, container, *args):
             threading.Event().wait()  # forever
         yield frame
 
-video._PyAVVideo._decode = stalling
+PyAVVideo._decode = stalling
 """
 
 

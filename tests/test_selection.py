@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from seetrek_torch import SeeTrek, VideoAnalysis
 from seetrek_torch.errors import InputError
-from seetrek_torch.selection import (authors_balanced_topk, balanced_topk, select_keyframes, temporal_topk, topk,
+from seetrek_torch.semantics.selection import (authors_balanced_topk, balanced_topk, select_keyframes, temporal_topk, topk,
                                      uniform, valid_mask)
 
 

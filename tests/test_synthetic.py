@@ -8,7 +8,7 @@ import torch.nn.functional as F
 from skimage import data as skimage_data
 
 from seetrek_torch.errors import InputError
-from seetrek_torch.synthetic import (
+from seetrek_torch.testing import (
     POSTERS,
     ROOM_MAX,
     ROOM_MIN,

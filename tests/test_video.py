@@ -8,11 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from seetrek_torch import video
 from seetrek_torch.errors import InputError, VideoReadError
-from seetrek_torch.grey import grey_frames
-from seetrek_torch.synthetic import render_room, smooth_path, write_video
+from seetrek_torch.video.grey import grey_frames
+from seetrek_torch.testing import render_room, smooth_path, write_video
 from seetrek_torch.video import VideoSource, open_video
+from seetrek_torch.video import pyav_reader
+from seetrek_torch.video.decord_reader import DecordVideo
+from seetrek_torch.video.packets import pts_in_decode_order
+from seetrek_torch.video.pyav_reader import PyAVVideo
 
 NUM_FRAMES, HEIGHT, WIDTH = 40, 120, 160
 READERS = ("auto", "pyav", "decord")
@@ -337,8 +340,8 @@ def test_grey_falls_back_to_torch_where_ffmpeg_loses_columns(clip, monkeypatch):
         grey[..., -4:] = 0
         return grey
 
-    decoder_grey = video._decoder_grey
-    monkeypatch.setattr(video, "_decoder_grey", losing_columns)
+    decoder_grey = pyav_reader._decoder_grey
+    monkeypatch.setattr(pyav_reader, "_decoder_grey", losing_columns)
     with open_video(clip, reader="pyav") as source:
         _, rgb, grey = grey_scan(source, 4, (HEIGHT, WIDTH))
         assert source._grey_faithful == {("yuv420p", 2, 0, (HEIGHT, WIDTH)): False}
@@ -402,7 +405,7 @@ def test_b_frames_with_decode_timestamps_as_pts_come_out_in_the_order_shown(clip
         assert plain._timestamps_identify_frames()  # well-formed B-frames: pts sorted from the packets
     wanted = [37, 5, 22, 5, 2, 39]
     with open_video(path, reader=reader) as source:
-        assert isinstance(source, video._PyAVVideo)  # decord's reads by index land off, see below
+        assert isinstance(source, PyAVVideo)  # decord's reads by index land off, see below
         assert not source._timestamps_identify_frames()
         assert torch.equal(source.read(wanted), expected[wanted])  # before a scan: from the start
         for interval in (4, 3):  # every frame counted, then the pts each frame carried in that scan
@@ -433,7 +436,7 @@ def test_a_stream_that_may_reorder_but_used_no_b_frames_keeps_the_fast_paths(fra
         pts = [packet.pts for packet in container.demux(stream) if packet.size]
     with av.open(str(path)) as container:
         types = {int(frame.pict_type) for frame in container.decode(video=0)}
-    assert pts == sorted(pts) and video._pts_in_decode_order(True, pts) and types == {1, 2}  # I and P only
+    assert pts == sorted(pts) and pts_in_decode_order(True, pts) and types == {1, 2}  # I and P only
     expected = decode_packed(path)
     wanted = [37, 5, 22, 5, 2, 39]
     with open_video(path) as source:
@@ -443,7 +446,7 @@ def test_a_stream_that_may_reorder_but_used_no_b_frames_keeps_the_fast_paths(fra
         indices, decoded = scan(source, 4)
         assert torch.equal(indices, torch.arange(0, NUM_FRAMES, 4)) and torch.equal(decoded, expected[::4])
     with open_video(path, reader="decord") as source:
-        assert isinstance(source, video._DecordVideo)
+        assert isinstance(source, DecordVideo)
         assert torch.equal(source.read(wanted), expected[wanted])
 
 
@@ -474,7 +477,7 @@ def test_decoder_pts_out_of_order_are_read_and_scanned_in_the_order_shown(clip, 
     with av.open(str(path)) as container:
         shown = [frame.pts for frame in container.decode(video=0)]
     assert pts != sorted(pts) and shown != sorted(shown) and len(set(shown)) == NUM_FRAMES
-    assert not video._pts_in_decode_order(True, pts)  # packets' pts look like true ones
+    assert not pts_in_decode_order(True, pts)  # packets' pts look like true ones
     expected = decode_packed(path)
     assert torch.equal(expected, decode_packed(clip))
     wanted = list(range(30))

@@ -1,0 +1,305 @@
+"""Keyframe tracking: one reading of the camera's motion, moved from frame to frame against its keyframe.
+
+The kinds of step (PnP on the keyframe's points of known depth, rotation only, essential matrix, hold),
+rekeying with triangulated depths, and the rival reading a near-planar two-view step forks off.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any, Optional
+
+import torch
+import torch.nn.functional as F
+
+from .epipolar import essential_ransac, nearest_rotation, pose_from_essential, rotation_ransac, triangulate_depths
+from .matching import match_features
+from .pose_refinement import refine_pnp, refine_pose, sampson_inliers, sampson_score
+
+__all__ = ["StepStatus", "Pose", "Keyframe", "Track", "Matched", "KeyframeTracker"]
+
+
+class StepStatus(enum.IntEnum):
+    """How the pose of a sampled frame was obtained."""
+
+    TRACKED = 0  # full pose: essential matrix, or the keyframe's 3D points (PnP), against the keyframe
+    ROTATION = 1  # too little parallax against the keyframe: rotation only, the centre holds
+    HELD = 2  # too few matches or inliers (blank frame, cut, blur): the whole pose holds
+    FIRST = 3  # the first frame defines the world
+
+
+@dataclass
+class Keyframe:
+    keypoints: torch.Tensor  # (N, 2) pixels
+    descriptors: torch.Tensor  # (N, D)
+    rotation: torch.Tensor  # (3, 3) camera-to-world
+    center: torch.Tensor  # (3,)
+    depths: torch.Tensor  # (N,) depth of each keypoint in world units, NaN when unknown
+    matches: int = 0  # matches of the first frame tracked against this keyframe
+
+
+Pose = tuple[torch.Tensor, torch.Tensor, StepStatus]  # rotation (3, 3), centre (3,), status
+
+
+@dataclass
+class Track:
+    """One reading of the camera's motion: its keyframe and pose, and its poses not yet settled."""
+
+    rotation: torch.Tensor  # (3, 3) camera-to-world
+    center: torch.Tensor  # (3,)
+    keyframe: Optional[Keyframe] = None
+    # the last pose against the keyframe, the next PnP's start; None: no motion yet
+    relative: Optional[tuple[torch.Tensor, torch.Tensor]] = None
+    held: int = 0
+    support: float = 0.0  # epipolar MSAC of its PnP poses on all matches since the tracks split
+    explained: bool = False  # its points of known depth gave the pose of the last frame
+    poses: list[Pose] = field(default_factory=list)
+
+    def fork(self) -> "Track":
+        return replace(self, poses=list(self.poses))
+
+
+@dataclass
+class Matched:
+    """A frame matched against a keyframe: index pairs (P, 2), unit bearings (P, 3) in both, the best
+    pure rotation (3, 3), the median misfit of that rotation in pixels (the parallax) and how many
+    matches it fits within ``ransac_threshold_px`` (the still part of the view)."""
+
+    pairs: torch.Tensor
+    b1: torch.Tensor
+    b2: torch.Tensor
+    rotation: torch.Tensor
+    parallax: float
+    still: int
+
+
+class KeyframeTracker:
+    """Moves a :class:`Track` from frame to frame against its keyframe.
+
+    Each frame is matched against the track's keyframe:
+
+    - if the keyframe has points of known depth, the pose comes from them (robust Gauss-Newton PnP,
+      started from the last pose and from no motion, the better kept); they fix the scale and
+      resolve the rotation/translation ambiguity of near-planar views;
+    - a view that moved by more than the keyframe parallax, but of which a pure rotation still fits at
+      least ``still_share`` of the matches within ``ransac_threshold_px`` (and ``min_inliers`` of them), is
+      a still camera with something moving in front of it (a hand with an object): only the rotation is
+      taken, and the keyframe with its depths stays unless the matches to it ran low. Otherwise the
+      moving part's matches would make a translation, and the depths triangulated from it would carry
+      that translation on. On real clips such views had 25-35% of their matches that close; on rendered
+      hand-held walks, whose distant points fit a rotation best, at most 15% (``bench_odometry.py
+      --real``, ``benchmarks/NOTES.md`` entry 38);
+    - else, if a pure rotation explains the matches, only the rotation is taken and the centre holds,
+      so a static camera or a pan does not drift. "Explains" means a median misfit below
+      ``keyframe_parallax_px`` with ``scale="relative"``, where the two-view pose seeds the depths of
+      all later PnP steps and must not come from a baseline too short to fix the translation, and
+      below ``min_parallax_px`` with ``scale="unit"``, where each step stands alone;
+    - else the essential matrix (5-point RANSAC, cheirality) gives the motion at unit length; with
+      ``scale="relative"`` the depths it triangulates carry that scale on through the PnP steps, with
+      ``scale="unit"`` (the paper's choice) every step has it.
+
+    A frame becomes the keyframe once its parallax reaches ``keyframe_parallax_px`` or its matches
+    drop below ``rekey_fraction`` of the keyframe's; its pose is then polished on the Sampson error
+    and its points triangulated.
+    """
+
+    def __init__(self, intrinsics: torch.Tensor, conf: dict[str, Any]) -> None:
+        """``intrinsics``: (3, 3) of the frames; ``conf``: :attr:`Odometry.default_conf` with the caller's choices."""
+        self.conf = conf
+        self.intrinsics = intrinsics.double()
+        self._k_inv = torch.linalg.inv(self.intrinsics)
+        self._focal = float(self.intrinsics[0, 0])
+        self._generator = torch.Generator().manual_seed(conf["seed"])
+
+    def _bearings(self, points: torch.Tensor) -> torch.Tensor:
+        rays = torch.cat([points.double(), torch.ones_like(points[:, :1], dtype=torch.float64)], 1) @ self._k_inv.T
+        return rays / rays.norm(dim=1, keepdim=True)
+
+    def _match(self, kf: Keyframe, keypoints: torch.Tensor, descriptors: torch.Tensor) -> Optional[Matched]:
+        c = self.conf
+        pairs = match_features(kf.descriptors, descriptors, c["ratio"], c["max_hamming"])
+        if pairs.shape[0] < c["min_matches"]:
+            return None
+        b1, b2 = self._bearings(kf.keypoints[pairs[:, 0]]), self._bearings(keypoints[pairs[:, 1]])
+        rotation, residual = rotation_ransac(
+            b1, b2, self._focal, c["ransac_threshold_px"], c["rotation_hypotheses"], self._generator
+        )
+        still = int((residual < c["ransac_threshold_px"]).sum())
+        return Matched(pairs, b1, b2, rotation, float(residual.median()), still)
+
+    def _new_keyframe(self, track: Track, keypoints, descriptors, depths: Optional[torch.Tensor] = None) -> None:
+        if depths is None:
+            depths = torch.full((keypoints.shape[0],), float("nan"), dtype=torch.float64)
+        track.keyframe = Keyframe(keypoints, descriptors, track.rotation, track.center, depths)
+        track.relative = None
+
+    def _result(self, track: Track, status: StepStatus) -> None:
+        track.poses.append((track.rotation, track.center, status))
+
+    def _hold(self, track: Track, keypoints, descriptors) -> None:
+        track.held += 1
+        if track.held > self.conf["max_held"]:
+            # a cut to a new scene: start over from here, the pose continues where it was
+            self._new_keyframe(track, keypoints, descriptors)
+            track.held = 0
+        self._result(track, StepStatus.HELD)
+
+    def step(self, track: Track, keypoints: torch.Tensor, descriptors: torch.Tensor,
+             matched: dict[int, Optional[Matched]], compare: bool, may_split: bool) -> Optional[Track]:
+        """Move ``track`` to the frame of ``keypoints (N, 2)`` and ``descriptors (N, D)``.
+
+        Args:
+            matched: matches against a keyframe, by its descriptors' id, shared by the tracks of one frame.
+            compare: several tracks are being compared: add this frame's evidence to ``track.support``.
+            may_split: ``track`` is the lone track: a two-view step may fork a rival reading of the motion.
+
+        Returns:
+            the rival track forked off by a near-planar two-view step, else None.
+        """
+        c = self.conf
+        kf, track.explained = track.keyframe, False
+        if kf is None:
+            self._new_keyframe(track, keypoints, descriptors)
+            return self._result(track, StepStatus.FIRST)
+        # split tracks that rekeyed on the same frame hold keyframes of the same features
+        if id(kf.descriptors) not in matched:
+            matched[id(kf.descriptors)] = self._match(kf, keypoints, descriptors)
+        m = matched[id(kf.descriptors)]
+        if m is None:
+            return self._hold(track, keypoints, descriptors)
+        track.held = 0
+        kf.matches = kf.matches or m.pairs.shape[0]
+        thinned = m.pairs.shape[0] < c["rekey_fraction"] * kf.matches
+        moved = m.parallax >= c["keyframe_parallax_px"]
+        if moved and m.still >= max(c["min_inliers"], c["still_share"] * m.pairs.shape[0]):
+            return self._rotation_step(track, m.rotation, thinned, keypoints, descriptors)
+        rekey = moved or thinned
+        known = kf.depths[m.pairs[:, 0]]
+        if c["scale"] == "relative" and int(torch.isfinite(known).sum()) >= c["min_pnp_points"]:
+            if self._pnp_step(track, m, known, rekey, keypoints, descriptors, compare):
+                return None
+        if m.parallax < c["keyframe_parallax_px" if c["scale"] == "relative" else "min_parallax_px"]:
+            return self._rotation_step(track, m.rotation, rekey, keypoints, descriptors)
+        return self._essential_step(track, m, keypoints, descriptors, may_split)
+
+    def _set_pose(self, track: Track, rotation: torch.Tensor, translation: torch.Tensor) -> None:
+        """Pose from the motion relative to the keyframe, ``X_new = R X_kf + t``."""
+        kf = track.keyframe
+        # back onto SO(3): over thousands of chained steps, rounding would drift the product off it
+        track.rotation = nearest_rotation(kf.rotation @ rotation.T)
+        track.center = kf.center - track.rotation @ translation
+
+    def _rotation_step(self, track, rotation, rekey, keypoints, descriptors) -> None:
+        self._set_pose(track, rotation, torch.zeros(3, dtype=torch.float64))
+        if rekey:
+            # the view is leaving the keyframe (a pan): move the keyframe, depths are lost
+            self._new_keyframe(track, keypoints, descriptors)
+        self._result(track, StepStatus.ROTATION)
+
+    def _rekey(self, track, rotation, translation, pairs, b1, b2, n1, n2, keypoints, descriptors) -> None:
+        """Make the current frame the keyframe, with depths triangulated against the old one and carried over."""
+        c = self.conf
+        length = translation.norm()
+        # the two-view polish of the whole pose, free of the old depths' noise
+        rotation, direction = refine_pose(rotation, translation / length, n1, n2, c["refine_iterations"])
+        translation = direction * length
+        self._set_pose(track, rotation, translation)
+        _, z2 = triangulate_depths(b1, b2, rotation, translation, c["min_triangulation_deg"])
+        # a point of known depth that the new pose still explains carries it over (moved into the new
+        # camera), averaged with its new triangulation: replacing it would restart the scale's noise at
+        # every new keyframe (benchmarks/NOTES.md, entry 18)
+        known = track.keyframe.depths[pairs[:, 0]]
+        moved = (b1 * (known / b1[:, 2])[:, None]) @ rotation.T + translation
+        misfit = (moved[:, :2] / moved[:, 2:] - n2).norm(dim=1) * self._focal
+        carried = torch.isfinite(known) & (moved[:, 2] > 0) & (misfit < c["pnp_threshold_px"])
+        fused = torch.where(torch.isfinite(z2), (moved[:, 2] + z2) / 2, moved[:, 2])
+        z2 = torch.where(carried, fused, z2)
+        depths = torch.full((keypoints.shape[0],), float("nan"), dtype=torch.float64)
+        depths[pairs[:, 1]] = z2
+        self._new_keyframe(track, keypoints, descriptors, depths)
+        self._result(track, StepStatus.TRACKED)
+
+    def _pnp_step(self, track: Track, m: Matched, known, rekey, keypoints, descriptors, compare: bool) -> bool:
+        """Pose from the keyframe's points of known depth; False when they do not explain the view."""
+        c = self.conf
+        have = torch.isfinite(known)
+        points = m.b1[have] * (known[have] / m.b1[have, 2])[:, None]
+        n2 = m.b2[:, :2] / m.b2[:, 2:]
+        best = None
+        # the last pose against this keyframe is the natural start; no motion is the fallback when
+        # that start explains too few points (it can sit in the wrong basin of a near-planar view)
+        no_motion = (torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64))
+        for start_r, start_t in [no_motion] if track.relative is None else [track.relative, no_motion]:
+            r, t, error = refine_pnp(start_r, start_t, points, n2[have], c["pnp_iterations"])
+            inliers = int((error * self._focal < c["pnp_threshold_px"]).sum())
+            if torch.isfinite(t).all() and (best is None or inliers > best[2]):
+                best = (r, t, inliers)
+            if best is not None and best[2] >= c["pnp_confident_ratio"] * int(have.sum()):
+                break
+        if best is None or best[2] < max(c["min_pnp_points"], c["pnp_min_inlier_ratio"] * int(have.sum())):
+            return False
+        rotation, translation = best[0], best[1]
+        track.relative, track.explained = (rotation, translation), True
+        n1 = m.b1[:, :2] / m.b1[:, 2:]
+        threshold = c["ransac_threshold_px"] / self._focal
+        if compare:
+            # the evidence between split tracks: the epipolar fit of the pose on all the matches, the same
+            # points for every track (its own points of known depth would favour the track with more)
+            track.support += sampson_score(rotation, translation, n1, n2, threshold)
+        if not rekey:
+            self._set_pose(track, rotation, translation)
+            self._result(track, StepStatus.TRACKED)
+            return True
+        fit = sampson_inliers(rotation, translation, n1, n2, threshold)
+        if int(fit.sum()) < c["min_inliers"] or translation.norm() == 0:
+            self._set_pose(track, rotation, translation)
+            self._result(track, StepStatus.TRACKED)
+            return True
+        self._rekey(track, rotation, translation, m.pairs[fit], m.b1[fit], m.b2[fit], n1[fit], n2[fit],
+                    keypoints, descriptors)
+        return True
+
+    def _essential_step(self, track: Track, m: Matched, keypoints, descriptors, may_split: bool) -> Optional[Track]:
+        """Two-view pose when the keyframe has no known depths (start, after a pan or a cut).
+
+        A rival motion of nearly the winner's score is followed as a track of its own (class docstring).
+        """
+        c = self.conf
+        n1, n2 = m.b1[:, :2] / m.b1[:, 2:], m.b2[:, :2] / m.b2[:, 2:]
+        # only a lone track with depths to compare can split: otherwise no rival is looked for
+        splits = c["scale"] == "relative" and may_split
+        fit, rival = essential_ransac(
+            n1, n2, c["ransac_threshold_px"] / self._focal, self._generator, c["ransac_batch"], c["ransac_rounds"],
+            rival_angle_deg=c["rival_angle_deg"] if splits else None,
+        )
+        # the rival's track starts from this one as it is before the winner moves it
+        forked = track.fork() if rival is not None and rival.score >= c["rival_ratio"] * fit.score else None
+        start = track.center
+        if not self._two_view(track, fit, m, n1, n2, keypoints, descriptors):
+            return self._hold(track, keypoints, descriptors)
+        # the polish can carry the rival into the winner's motion: then it is no other reading
+        if forked is not None and self._two_view(forked, rival, m, n1, n2, keypoints, descriptors):
+            cosine = F.cosine_similarity(track.center - start, forked.center - start, dim=0)
+            if float(cosine) < math.cos(math.radians(c["rival_angle_deg"])):
+                return forked
+        return None
+
+    def _two_view(self, track: Track, fit, m: Matched, n1, n2, keypoints, descriptors) -> bool:
+        """Rekey ``track`` on an essential fit; False when the fit is too weak or puts the points behind."""
+        c = self.conf
+        if fit is None or int(fit.inliers.sum()) < c["min_inliers"]:
+            return False
+        inliers = fit.inliers
+        x1, x2 = track.keyframe.keypoints[m.pairs[inliers, 0]], keypoints[m.pairs[inliers, 1]]
+        rotation, direction, in_front = pose_from_essential(fit.matrix, self.intrinsics, x1, x2)
+        if in_front < c["min_inliers"] // 2 or not (torch.isfinite(rotation).all() and torch.isfinite(direction).all()):
+            return False
+        # unit length, with either scale: carrying the last step's length over to a restart after a pan or
+        # a lost track was tried and made the fast walk's ATE/spread worse (0.40 -> 0.61, NOTES.md entry 36)
+        self._rekey(
+            track, rotation, direction, m.pairs[inliers], m.b1[inliers], m.b2[inliers], n1[inliers],
+            n2[inliers], keypoints, descriptors,
+        )
+        return True

@@ -1,0 +1,214 @@
+"""Video -> VideoAnalysis: one streaming pass of detection and odometry over the sampled frames."""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import nullcontext
+from typing import Optional
+
+import torch
+
+from ..runtime.allocator import limit_malloc_arenas, release_free_memory
+from ..config import SeeTrekConfig
+from ..errors import VideoReadError
+from ..geometry.features import BinaryFeatures
+from ..video.grey import odometry_size
+from ..geometry.intrinsics import parse_intrinsics, scale_intrinsics
+from ..geometry.odometry import Odometry
+from ..runtime.threads import available_cores, prefetch, torch_threads
+from .results import VideoAnalysis
+
+__all__ = ["CameraTracker", "track_camera", "analyze_source"]
+
+_TRIM_EVERY = 8  # chunks between heap trims: bounds the free holes at ~40 MB, costs < 1% of the time
+
+
+class CameraTracker:
+    """Camera poses of a stream of sampled-frame chunks: grey frames -> features -> odometry.
+
+    Args:
+        config: the settings (intrinsics, fov_degrees, odometry_width, max_features, scale).
+        height, width: source frame size.
+        features: a shared feature extractor, or None to make one.
+    """
+
+    def __init__(self, config: SeeTrekConfig, height: int, width: int, features: Optional[BinaryFeatures] = None):
+        self.intrinsics = parse_intrinsics(config.intrinsics, height, width, config.fov_degrees)
+        self.size = odometry_size(height, width, config.odometry_width)
+        self.features = features if features is not None else BinaryFeatures(max_keypoints=config.max_features)
+        scaled = scale_intrinsics(self.intrinsics, self.size[1] / width, self.size[0] / height)
+        self.odometry = Odometry(scaled, scale=config.scale)
+
+    def describe(self, grey: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Keypoints of a chunk of grey frames (B, 1, h, w) at ``size``: the stateless half, safe in another thread."""
+        return self.features(grey)
+
+    def track(self, found: dict[str, torch.Tensor]) -> None:
+        """Chain the poses of a chunk described by :meth:`describe`, in frame order."""
+        for b in range(found["mask"].shape[0]):
+            keep = found["mask"][b]
+            self.odometry.update(found["keypoints"][b][keep], found["descriptors"][b][keep])
+
+    def update(self, grey: torch.Tensor) -> None:
+        """Track a chunk of consecutive sampled grey frames (B, 1, h, w) at ``size``."""
+        self.track(self.describe(grey))
+
+    def poses(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """rotations (M, 3, 3) float32 camera-to-world, centres (M, 3) float32, status (M,) int8."""
+        rotations, centers, status = self.odometry.trajectory()
+        return rotations.float(), centers.float(), status
+
+
+def _sampled_chunks(source, config: SeeTrekConfig, grey_size: tuple[int, int], progress):
+    """(indices, RGB, grey) of every ``config.interval``-th frame in chunks, advancing ``progress`` by source frames."""
+    for chunk_indices, frames, grey in source.iter_sampled_with_grey(config.interval, grey_size, config.chunk_size):
+        if progress is not None:
+            progress.update(int(frames.shape[0]) * config.interval)
+        yield chunk_indices, frames, grey
+
+
+def _described(chunks, tracker: CameraTracker, timer: dict):
+    """(indices, frames, keypoints) of each chunk: the feature stage, inline or in a thread of its own.
+
+    Inference mode is entered per chunk, never across a ``yield``: a generator left suspended there (the
+    consumer raised) would restore the mode whenever it is collected, in the consumer's thread.
+    """
+    for chunk_indices, frames, grey in chunks:
+        began = time.perf_counter()
+        with torch.inference_mode():
+            found = tracker.describe(grey)
+        timer["features"] += time.perf_counter() - began
+        yield chunk_indices, frames, found
+
+
+def _no_frames(source) -> VideoReadError:
+    return VideoReadError(f"{source.info.name}: no frames could be decoded")
+
+
+def track_camera(source, config: SeeTrekConfig) -> tuple[torch.Tensor, CameraTracker]:
+    """Odometry alone over every ``config.interval``-th frame: (M,) frame numbers and the tracker."""
+    tracker = CameraTracker(config, source.info.height, source.info.width)
+    indices = []
+    with torch.inference_mode(), torch_threads(config.odometry_threads):
+        for chunk_indices, _, grey in _sampled_chunks(source, config, tracker.size, None):
+            tracker.update(grey)
+            indices.append(chunk_indices)
+    if not indices:
+        raise _no_frames(source)
+    return torch.cat(indices).long(), tracker
+
+
+def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeatures, progress=None) -> VideoAnalysis:
+    """Detect classes and track the camera over every ``config.interval``-th frame of ``source``.
+
+    Three stages overlap: a reader thread decodes ahead, detector threads run onnxruntime on the
+    chunks, and the calling thread runs odometry meanwhile (both release the GIL in their kernels).
+    The detector sees every ``config.detection_stride``-th sampled frame; odometry sees them all.
+    ``config.detector_threads`` detector calls run at once, each on one core (single-threaded calls on
+    consecutive chunks waste none of the time a multi-threaded call loses to its barriers when
+    odometry and decoding share the cores); ``config.odometry_threads`` budgets the odometry.
+
+    Args:
+        source: an open :class:`~seetrek_torch.video.VideoSource`.
+        config: the settings.
+        detector: a :class:`~seetrek_torch.semantics.detector.Detector`.
+        features: the odometry feature extractor.
+        progress: optional tqdm-like bar, advanced by source frames.
+    """
+    limit_malloc_arenas()  # before the reader and detector threads make their first allocations
+    workers = config.detector_threads or available_cores()
+    info = source.info
+    tracker = CameraTracker(config, info.height, info.width, features)
+    indices, detections = [], deque()
+    class_sets: list[frozenset] = []
+    detection_counts: list[int] = []
+    detected: list[bool] = []
+    sampled = 0
+    timer = {"odometry": 0.0, "features": 0.0, "detector": 0.0, "wait_detector": 0.0, "wait_reader": 0.0}
+
+    def collect(pending: tuple) -> None:
+        """Class sets and detection counts of one chunk: its detected frames' from the future, none for the rest."""
+        count, first, future = pending
+        found = []
+        if future is not None:
+            waited = time.perf_counter()
+            found, seconds = future.result()
+            timer["wait_detector"] += time.perf_counter() - waited
+            timer["detector"] += seconds
+        ran = [False] * count
+        ran[first::config.detection_stride] = [True] * len(found)
+        results = iter(found)
+        names = [next(results) if flag else [] for flag in ran]
+        class_sets.extend(frozenset(n) for n in names)
+        detection_counts.extend(len(n) for n in names)
+        detected.extend(ran)
+
+    start = time.perf_counter()
+    with (
+        torch.inference_mode(),
+        torch_threads(config.odometry_threads),
+        (progress if progress is not None else nullcontext()),
+        ThreadPoolExecutor(workers, thread_name_prefix="seetrek-detect") as detect,
+        prefetch(_sampled_chunks(source, config, tracker.size, progress), depth=2) as decoded,
+        _feature_stage(_described(decoded, tracker, timer), config.feature_thread) as chunks,
+    ):
+        while True:
+            waited, described = time.perf_counter(), timer["features"]
+            chunk = next(chunks, None)
+            waited = time.perf_counter() - waited
+            # without a feature thread the keypoints were extracted inside next(): that is not waiting
+            timer["wait_reader"] += waited if config.feature_thread else waited - (timer["features"] - described)
+            if chunk is None:
+                break
+            chunk_indices, frames, found = chunk
+            # the chunk's frames at sampled positions that are multiples of the detection stride
+            first = -sampled % config.detection_stride
+            picked = frames[first::config.detection_stride]
+            future = detect.submit(_timed, detector.class_names, picked) if len(picked) else None
+            detections.append((frames.shape[0], first, future))
+            sampled += frames.shape[0]
+            began = time.perf_counter()
+            tracker.track(found)
+            timer["odometry"] += time.perf_counter() - began
+            indices.append(chunk_indices)
+            if len(indices) % _TRIM_EVERY == 0:
+                release_free_memory()
+            # at most one chunk per detector thread, plus one, waits: that bounds the frames held in memory
+            while len(detections) > workers + 1 or (detections and _ready(detections[0])):
+                collect(detections.popleft())
+        while detections:
+            collect(detections.popleft())
+    if not indices:
+        raise _no_frames(source)
+    timer["total"] = time.perf_counter() - start
+    rotations, centers, status = tracker.poses()
+    return VideoAnalysis(
+        frame_indices=torch.cat(indices).long(),
+        positions=centers,
+        rotations=rotations,
+        step_status=status,
+        class_sets=class_sets,
+        fps=float(info.fps),
+        num_frames=int(source.info.num_frames),
+        size=(int(info.height), int(info.width)),
+        intrinsics=tracker.intrinsics,
+        detected=torch.tensor(detected, dtype=torch.bool),
+        detection_counts=torch.tensor(detection_counts, dtype=torch.long),
+        timings=timer,
+    )
+
+
+def _feature_stage(described, in_thread: bool):
+    """The described chunks, extracted a chunk ahead in a thread of their own or inline."""
+    return prefetch(described, depth=1, name="seetrek-features") if in_thread else nullcontext(described)
+
+
+def _ready(pending: tuple) -> bool:
+    return pending[2] is None or pending[2].done()
+
+
+def _timed(function, *args):
+    began = time.perf_counter()
+    return function(*args), time.perf_counter() - began

@@ -1,0 +1,13 @@
+"""Test and benchmark scaffolding, apart from the runtime: a rendered room, camera paths, video and pose files.
+
+Every rendered frame comes with its exact camera pose, so tests and benchmarks score the pipeline against
+the truth. Not needed to run See&Trek.
+"""
+
+from .camera_paths import look_at, pan_path, smooth_path, static_path
+from .files import read_tum_trajectory, write_tum_trajectory, write_video
+from .room import FACES, POSTERS, ROOM_MAX, ROOM_MIN, TEXELS_PER_METER, Poster, render_room, surface_color
+
+__all__ = ["ROOM_MIN", "ROOM_MAX", "FACES", "TEXELS_PER_METER", "Poster", "POSTERS", "render_room", "surface_color",
+           "look_at", "smooth_path", "pan_path", "static_path", "write_video", "write_tum_trajectory",
+           "read_tum_trajectory"]

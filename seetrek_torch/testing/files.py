@@ -1,0 +1,108 @@
+"""Rendered frames and paths as files: H.264 videos written with PyAV, TUM trajectories."""
+
+from __future__ import annotations
+
+import os
+from fractions import Fraction
+from typing import Iterable, Mapping
+
+import av
+import torch
+import torch.nn.functional as F
+from kornia.geometry.conversions import quaternion_to_rotation_matrix, rotation_matrix_to_quaternion
+from torch import Tensor
+
+from ..errors import InputError
+from .arguments import describe
+
+__all__ = ["write_video", "write_tum_trajectory", "read_tum_trajectory"]
+
+def write_video(
+    frames: Tensor | Iterable[Tensor],
+    path: str | os.PathLike,
+    fps: float = 30,
+    codec: str = "libx264",
+    crf: int = 23,
+    pix_fmt: str = "yuv420p",
+    options: Mapping[str, str] | None = None,
+) -> None:
+    """Encode RGB frames to a video file with PyAV, one frame at a time.
+
+    Args:
+        frames: uint8 ``(T, 3, H, W)`` RGB, or an iterable of uint8 ``(B, 3, H, W)`` chunks (all the same
+            ``H, W``) so that a long video never has to be held in memory.
+        path: output file; the container follows the suffix (``.mp4``, ``.mkv``, ...).
+        fps: frame rate.
+        codec: FFmpeg encoder name, e.g. ``"libx264"`` or ``"libsvtav1"``.
+        crf: constant rate factor (quality; lower is better and bigger).
+        pix_fmt: pixel format of the stream; 4:2:0 formats need even ``H`` and ``W``.
+        options: further encoder options, e.g. ``{"preset": "slow"}``.
+    """
+    chunks = [frames] if isinstance(frames, Tensor) else frames
+    with av.open(os.fspath(path), mode="w") as container:
+        stream = None
+        for chunk in chunks:
+            if not (isinstance(chunk, Tensor) and chunk.dtype == torch.uint8 and chunk.ndim == 4
+                    and chunk.shape[1] == 3):
+                raise InputError(f"write_video: frames must be uint8 (T, 3, H, W) RGB, got {describe(chunk)}")
+            if stream is None:
+                stream = _open_stream(container, chunk.shape[2], chunk.shape[3], fps, codec, crf, pix_fmt, options)
+            if chunk.shape[2:] != (stream.height, stream.width):
+                raise InputError(f"write_video: every frame must be {stream.height}x{stream.width}, "
+                                 f"got {chunk.shape[2]}x{chunk.shape[3]}")
+            for image in chunk.permute(0, 2, 3, 1).contiguous().numpy():
+                container.mux(stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")))
+        if stream is None:
+            raise InputError(f"write_video: no frames to write to {os.fspath(path)}")
+        container.mux(stream.encode(None))
+
+
+def _open_stream(container, height: int, width: int, fps: float, codec: str, crf: int, pix_fmt: str,
+                 options: Mapping[str, str] | None):
+    """Add the video stream to ``container`` for frames of ``height x width``."""
+    if pix_fmt.startswith("yuv420") and (height % 2 or width % 2):
+        raise InputError(f"write_video: {pix_fmt} needs an even height and width, got {height}x{width}")
+    stream = container.add_stream(codec, rate=Fraction(fps).limit_denominator(1001))
+    stream.height, stream.width, stream.pix_fmt = height, width, pix_fmt
+    stream.options = {"crf": str(crf), **(options or {})}
+    return stream
+
+
+def write_tum_trajectory(path: str | os.PathLike, timestamps: Tensor, rotations: Tensor, centers: Tensor) -> None:
+    """Write camera-to-world poses in the TUM RGB-D format, one ``t tx ty tz qx qy qz qw`` line per pose.
+
+    Args:
+        path: output text file.
+        timestamps: ``(T,)`` seconds.
+        rotations: ``(T, 3, 3)`` camera-to-world rotations.
+        centers: ``(T, 3)`` camera centres.
+    """
+    count = timestamps.shape[0] if isinstance(timestamps, Tensor) and timestamps.ndim == 1 else -1
+    if count < 0 or not (isinstance(rotations, Tensor) and rotations.shape == (count, 3, 3)):
+        raise InputError(f"write_tum_trajectory: need timestamps (T,) and rotations (T, 3, 3), got "
+                         f"{describe(timestamps)} and {describe(rotations)}")
+    if not (isinstance(centers, Tensor) and centers.shape == (count, 3)):
+        raise InputError(f"write_tum_trajectory: centers must be ({count}, 3), got {describe(centers)}")
+    quaternions = rotation_matrix_to_quaternion(rotations.double())  # (w, x, y, z)
+    quaternions = quaternions * torch.where(quaternions[:, :1] < 0, -1.0, 1.0).double()  # one sign per rotation
+    lines = ["# timestamp tx ty tz qx qy qz qw"]
+    for t, c, q in zip(timestamps.tolist(), centers.double().tolist(), quaternions.tolist()):
+        lines.append(f"{t:.6f} {c[0]:.6f} {c[1]:.6f} {c[2]:.6f} {q[1]:.8f} {q[2]:.8f} {q[3]:.8f} {q[0]:.8f}")
+    with open(path, "w", encoding="utf-8") as file:
+        file.write("\n".join(lines) + "\n")
+
+
+def read_tum_trajectory(path: str | os.PathLike) -> tuple[Tensor, Tensor, Tensor]:
+    """Read a TUM RGB-D trajectory file (``#`` comment lines are skipped).
+
+    Returns:
+        timestamps ``(T,)`` float64, rotations ``(T, 3, 3)`` and centres ``(T, 3)`` float32, camera-to-world.
+    """
+    with open(path, encoding="utf-8") as file:
+        rows = [line.split() for line in file if line.strip() and not line.lstrip().startswith("#")]
+    if not rows or any(len(row) != 8 for row in rows):
+        raise InputError(f"read_tum_trajectory: {os.fspath(path)} needs lines of 8 numbers 't tx ty tz qx qy qz qw'")
+    values = torch.tensor([[float(value) for value in row] for row in rows], dtype=torch.float64)
+    wxyz = torch.cat([values[:, 7:8], values[:, 4:7]], 1)
+    rotations = quaternion_to_rotation_matrix(F.normalize(wxyz, dim=1))
+    return values[:, 0], rotations.float(), values[:, 1:4].float()
