@@ -76,12 +76,16 @@ class UniformFrames:
         keyframe_indices: (K,) long source frame numbers.
         prompt: the question alone (there is no spatial information to describe).
         error: why See&Trek failed.
+        fps: frames per second of the source, for the frames' times.
+        num_frames: frame count of the source.
     """
 
     keyframes: torch.Tensor
     keyframe_indices: torch.Tensor
     prompt: str
     error: str
+    fps: float
+    num_frames: int
 
     def images(self) -> list[torch.Tensor]:
         """The K frames, each (3, H, W) uint8 (the model order of SeeTrekResult.images, without plots)."""
@@ -101,7 +105,7 @@ def uniform_frames(video: Any, keyframes: int, question: str, error: str = "", b
             raise InputError(f"{info.name}: bounds {tuple(bounds)} hold no frame of the video")
         indices = torch.linspace(first, last, keyframes).round().long().unique()
         frames = source.read(indices.tolist())
-    return UniformFrames(fit_long_side(frames, frame_size), indices, question, error)
+    return UniformFrames(fit_long_side(frames, frame_size), indices, question, error, info.fps, info.num_frames)
 
 
 def _item_name(item: Any, index: int) -> str:

@@ -13,6 +13,10 @@ from seetrek_torch.collate import ResultBatch, UniformFrames
 from seetrek_torch.encoding.presets import config_from_preset
 
 SETTINGS = dict(keyframes=4, detector_size=320)
+try:
+    from tiny_hf import FAMILIES
+except ImportError:  # no transformers: the processor tests skip
+    FAMILIES = ("qwen2_5_vl",)
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +42,7 @@ def test_without_processor_a_batch_is_a_list_of_results(seetrek, short_videos, a
     assert batch.info.skipped == [] and batch.info.fallbacks == []
 
 
-@pytest.mark.parametrize("name", ["qwen2_5_vl", "qwen2_vl", "llava_onevision", "internvl3"])
+@pytest.mark.parametrize("name", FAMILIES)
 def test_dataloader_with_two_workers_yields_model_ready_batches(name, built_detector, short_videos, analysis_cache_dir):
     pytest.importorskip("transformers")
     from tiny_hf import build

@@ -2,6 +2,7 @@
 
 import importlib
 import json
+import re
 import sys
 
 import pytest
@@ -10,10 +11,11 @@ from PIL import Image
 
 pytest.importorskip("transformers")
 
-from tiny_hf import FAMILIES, build, make_tokenizer, placeholder_count, placeholder_ids  # noqa: E402
+from tiny_hf import FAMILIES, build, end_of_turn, make_tokenizer, model_type, placeholder_count, placeholder_ids  # noqa: E402
 from seetrek_torch import SeeTrek  # noqa: E402
 from seetrek_torch.errors import ConfigError, InputError, MissingDependencyError  # noqa: E402
-from seetrek_torch.hf import SeeTrekProcessor, answer_labels, build_messages, preset_for_processor  # noqa: E402
+from seetrek_torch.hf import SeeTrekProcessor, answer_labels, build_messages, openai_messages, preset_for_processor  # noqa: E402
+from seetrek_torch.hf.timing import seconds_per_temporal_patch  # noqa: E402
 from seetrek_torch.encoding.presets import config_from_preset, load_preset  # noqa: E402
 
 QUESTIONS = ["How many chairs are in the room?", "What is the distance between the sofa and the table?"]
@@ -42,11 +44,15 @@ def _pil(image: torch.Tensor) -> Image.Image:
     return Image.fromarray(image.permute(1, 2, 0).numpy())
 
 
-def test_family_presets_are_chosen_from_the_processor(family, wrapped):
-    name, processor, _ = family
-    assert preset_for_processor(processor) == name
+def test_family_presets_are_chosen_from_the_model_type_and_the_processor(family, wrapped):
+    name, processor, model = family
+    assert model.config.model_type == model_type(name)
+    assert preset_for_processor(processor, model.config.model_type) == name
+    by_class = load_preset(name)["processor_classes"]
+    assert preset_for_processor(processor) == (name if by_class else "default")  # a shared class claims nothing
     assert wrapped.preset == load_preset(name)
-    assert SeeTrekProcessor(processor).seetrek.config.keyframes == 8  # the preset's selection: the paper's K
+    chosen = SeeTrekProcessor(processor, model_type=model.config.model_type)
+    assert chosen.preset == load_preset(name) and chosen.seetrek.config.keyframes == 8  # the paper's K
 
 
 def test_batch_runs_forward_and_generate(family, wrapped, short_videos):
@@ -66,23 +72,26 @@ def test_batch_runs_forward_and_generate(family, wrapped, short_videos):
 
 
 def test_pixels_are_the_processors_own_on_the_same_images(family, wrapped, results):
-    """The K + 2 uint8 images reach the processor unchanged: the same pixels as from PIL images."""
+    """The K + 2 uint8 images reach the processor unchanged: the same pixels as the processor's own call on PIL
+    images, with the same text and timing arguments."""
     name, processor, _ = family
     result = results[0]
     batch = wrapped([result], [QUESTIONS[0]])
-    images = [_pil(image) for image in result.images()]
-    kwargs = dict(wrapped.preset.get("processor_kwargs", {}), return_tensors="pt")
-    if wrapped.preset["frames_as"] == "video":
-        text = processor.video_token + processor.image_token * 2
-        reference = processor(text=[text], images=[images[-2:]], videos=[images[:-2]], **kwargs)
-    else:
-        reference = processor(text=[processor.image_token * len(images)], images=[images], **kwargs)
+    messages = wrapped.messages(result, QUESTIONS[0])
+    text = processor.apply_chat_template([messages], tokenize=False, add_generation_prompt=True)
+    blocks = messages[0]["content"]
+    images = [_pil(b["image"]) for b in blocks if b["type"] == "image"]
+    videos = [[_pil(frame) for frame in b["video"]] for b in blocks if b["type"] == "video"]
+    reference = processor(text=text, images=[images], videos=videos or None, return_tensors="pt",
+                          **wrapped.processor_kwargs([result]))
     pixel_keys = [k for k in reference if k.startswith("pixel_values")]
     assert pixel_keys and sorted(pixel_keys) == sorted(k for k in batch if k.startswith("pixel_values"))
     for key in pixel_keys:
         assert torch.equal(batch[key], reference[key]), key
     expected = len(result.images()) if wrapped.preset["frames_as"] == "images" else 2
-    assert sum(1 for b in wrapped.messages(result)[0]["content"] if b["type"] == "image") == expected
+    assert len(images) == expected
+    if videos:
+        assert len(videos[0]) == len(result.keyframes) * wrapped.preset.get("frames_per_keyframe", 1)
 
 
 def test_messages_give_the_same_inputs_through_apply_chat_template(family, wrapped, results):
@@ -90,10 +99,11 @@ def test_messages_give_the_same_inputs_through_apply_chat_template(family, wrapp
     ours = wrapped([results[1]], [QUESTIONS[1]])
     theirs = processor.apply_chat_template(
         wrapped.messages(results[1], QUESTIONS[1]), tokenize=True, return_dict=True, add_generation_prompt=True,
-        return_tensors="pt", processor_kwargs=dict(wrapped.preset.get("processor_kwargs", {})))
+        return_tensors="pt", processor_kwargs=wrapped.processor_kwargs([results[1]]))
     assert sorted(ours) == sorted(theirs)
     for key in ours:
-        assert torch.equal(ours[key], theirs[key]), key
+        if key != "second_per_grid_ts":  # set from the keyframes' times (test_qwen2_5_vl_positions_follow...)
+            assert torch.equal(ours[key], theirs[key]), key
 
 
 def test_answers_become_labels_on_the_answer_tokens_only(family, wrapped, results):
@@ -101,7 +111,8 @@ def test_answers_become_labels_on_the_answer_tokens_only(family, wrapped, result
     batch = wrapped(results, QUESTIONS, answers=["3", "2.5 meters"])
     for row, answer in enumerate(["3", "2.5 meters"]):
         kept = batch["labels"][row][batch["labels"][row] != -100]
-        assert processor.tokenizer.decode(kept).startswith(answer + "<|im_end|>")
+        # a generation prompt may end before the space its template writes ("ASSISTANT: 3")
+        assert processor.tokenizer.decode(kept).lstrip().startswith(answer + end_of_turn(family[0]))
     assert torch.isfinite(model(**batch).loss)
 
 
@@ -201,8 +212,89 @@ def test_presets_ship_validate_and_size_the_images(built_detector, short_videos,
     assert result.keyframes.shape[-2:] == (72, 96) and result.bev.shape == (3, 64, 80)
     for bad, match in [({"frame_size": 8}, "frame_size"), ({"plot_size": [64]}, "plot_size"),
                        ({"selection": {"keyframes": 0}}, "selection"), ({"selection": {"k": 4}}, "selection"),
-                       ({"frames": "video"}, "unknown key"), ({"processor_kwargs": []}, "processor_kwargs")]:
+                       ({"frames": "video"}, "unknown key"), ({"processor_kwargs": []}, "processor_kwargs"),
+                       ({"frames_per_keyframe": 0}, "frames_per_keyframe"), ({"model_types": "qwen3_vl"}, "model_types")]:
         path.write_text(json.dumps({**small, **bad}))
         with pytest.raises(ConfigError, match=match):
             load_preset(path)
     assert config_from_preset("qwen2_5_vl", keyframes=16).keyframes == 16
+
+
+def _family_run(name, short_videos, analysis_cache_dir):
+    """(wrapped processor, model, results, batch) of both short videos through a family's preset."""
+    processor, model = build(name)
+    wrapped = SeeTrekProcessor(processor, SeeTrek(config_from_preset(name, **SETTINGS)), cache_dir=analysis_cache_dir)
+    results = [wrapped.encode(video) for video in short_videos]
+    return wrapped, model, results, wrapped(results, QUESTIONS)
+
+
+def test_qwen2_5_vl_temporal_positions_follow_the_keyframes_times(built_detector, short_videos, analysis_cache_dir):
+    """The model's temporal positions of the keyframes' video, read back in seconds, are the keyframes' times."""
+    wrapped, model, results, batch = _family_run("qwen2_5_vl", short_videos, analysis_cache_dir)
+    patch = wrapped.processor.video_processor.temporal_patch_size
+    expected = [seconds_per_temporal_patch(result, patch) for result in results]
+    assert batch["second_per_grid_ts"].tolist() == pytest.approx(expected)
+    positions, _ = model.model.get_rope_index(
+        batch["input_ids"], batch["mm_token_type_ids"], batch.get("image_grid_thw"), batch["video_grid_thw"],
+        batch["second_per_grid_ts"], batch["attention_mask"])
+    per_second = model.config.vision_config.tokens_per_second
+    for row, result in enumerate(results):
+        video = batch["input_ids"][row] == wrapped.processor.video_token_id
+        temporal = positions[0, row][video].unique()
+        assert temporal.numel() == len(result.keyframes) // patch
+        times = result.keyframe_indices.double() / result.analysis.fps
+        centres = times.reshape(-1, patch).mean(dim=1)  # the patches' times, first to last
+        span = float(temporal[-1] - temporal[0]) / per_second
+        assert abs(span - float(centres[-1] - centres[0])) <= 1 / per_second  # positions are whole steps
+
+
+def test_qwen3_vl_writes_each_keyframes_timestamp(built_detector, short_videos, analysis_cache_dir):
+    """Each keyframe is a temporal patch of its own, preceded by its time in seconds as the processor writes it."""
+    wrapped, _, results, batch = _family_run("qwen3_vl", short_videos, analysis_cache_dir)
+    assert wrapped.preset["frames_per_keyframe"] == wrapped.processor.video_processor.temporal_patch_size
+    for row, result in enumerate(results):
+        text = wrapped.tokenizer.decode(batch["input_ids"][row])
+        seconds = (result.keyframe_indices.double() / result.analysis.fps).tolist()
+        assert re.findall(r"<(\d+\.\d) seconds>", text) == [f"{t:.1f}" for t in seconds]
+        assert float(seconds[-1]) > 0.5  # the walk's keyframes lie apart in time, not 1/24 s
+
+
+def test_video_presets_pass_the_keyframes_times_and_image_presets_none(family, wrapped, results):
+    name, _, _ = family
+    kwargs = wrapped.processor_kwargs(results)
+    if wrapped.preset["frames_as"] == "video":
+        assert kwargs["do_sample_frames"] is False
+        metadata = kwargs["video_metadata"]
+        assert [m["frames_indices"] for m in metadata] == [
+            r.keyframe_indices.repeat_interleave(wrapped.preset.get("frames_per_keyframe", 1)).tolist() for r in results]
+        assert all(m["fps"] == r.analysis.fps and m["total_num_frames"] == r.analysis.num_frames
+                   for m, r in zip(metadata, results))
+    else:
+        assert "video_metadata" not in kwargs and "do_sample_frames" not in kwargs
+
+
+def test_openai_messages_hold_the_images_as_png_data_urls_then_the_prompt(results):
+    import base64
+
+    from seetrek_torch.encoding.png import decode_png
+
+    result = results[0]
+    (message,) = openai_messages(result, "Where is the cat?")
+    parts = message["content"]
+    assert message["role"] == "user" and [p["type"] for p in parts] == ["image_url"] * len(result.images()) + ["text"]
+    for part, image in zip(parts, result.images()):
+        prefix, data = part["image_url"]["url"].split(",", 1)
+        assert prefix == "data:image/png;base64" and torch.equal(decode_png(base64.b64decode(data)), image)  # lossless
+    assert parts[-1]["text"] == build_messages(result, load_preset("default"), "Where is the cat?")[0]["content"][-1]["text"]
+    assert openai_messages(result)[0]["content"][-1]["text"] == result.prompt
+
+
+def test_kimi_k25_writes_each_keyframes_timestamp(built_detector, short_videos, analysis_cache_dir):
+    """Each keyframe is a 4-frame chunk of its own, preceded by its time as HH:MM:SS.mmm."""
+    wrapped, _, results, batch = _family_run("kimi_k25", short_videos, analysis_cache_dir)
+    for row, result in enumerate(results):
+        text = wrapped.tokenizer.decode(batch["input_ids"][row])
+        stamps = re.findall(r"(\d\d):(\d\d):(\d\d)\.(\d{3})<\|media_begin\|>video", text)
+        seconds = [3600 * int(h) + 60 * int(m) + int(s) + int(ms) / 1000 for h, m, s, ms in stamps]
+        truth = (result.keyframe_indices.double() / result.analysis.fps).tolist()
+        assert seconds == pytest.approx(truth, abs=0.0011)  # the processor truncates to milliseconds

@@ -4,6 +4,9 @@ A preset is a JSON object:
 
 - ``prompt`` (required): the sentences of the paper's listing and the point format.
 - ``frames_as``: ``"images"`` (K image blocks) or ``"video"`` (one video block of K frames).
+- ``frames_per_keyframe``: with ``"video"``, how many times each keyframe is repeated in the video block
+  (default 1). A family whose video patches merge consecutive frames (Qwen3-VL: 2) gets each keyframe as
+  a temporal patch of its own, with its own timestamp, at the token cost of K images.
 - ``frame_size``: long side in pixels that larger keyframes are downscaled to before the markers are
   drawn, or ``null`` to keep the source resolution.
 - ``plot_size``: ``[height, width]`` of the BEV and 3D images, or ``null`` for the keyframes' size.
@@ -11,6 +14,8 @@ A preset is a JSON object:
   shorter side (default 0.07).
 - ``selection``: defaults for :func:`config_from_preset`: ``interval``, ``keyframes``, ``method``.
 - ``processor_kwargs``: keyword arguments for the transformers processor call (see ``seetrek_torch.hf``).
+- ``model_types``, ``processor_classes``: the checkpoints' ``config.model_type`` values and the processor
+  class names that get this preset (:func:`seetrek_torch.hf.preset_for_processor`).
 - ``name``, ``description``: free text.
 """
 
@@ -29,7 +34,8 @@ __all__ = ["load_preset", "available_presets", "config_from_preset"]
 _PROMPT_KEYS = ("universal", "trajectory", "points", "point_format", "point_separator")
 _FRAMES_AS = ("images", "video")
 _KEYS = (
-    "name", "description", "prompt", "frames_as", "frame_size", "plot_size", "selection", "processor_kwargs", "marker",
+    "name", "description", "prompt", "frames_as", "frames_per_keyframe", "frame_size", "plot_size", "selection",
+    "processor_kwargs", "marker", "model_types", "processor_classes",
 )
 # preset selection key -> SeeTrekConfig field
 _SELECTION = {"interval": "interval", "keyframes": "keyframes", "method": "selection"}
@@ -63,6 +69,13 @@ def _validate(preset: Any, origin: str) -> dict[str, Any]:
         raise ConfigError(f"preset {origin}: point_format may use only {{frame}}, {{x}}, {{y}}, {{z}}: {exc}") from exc
     if preset.get("frames_as", "images") not in _FRAMES_AS:
         raise ConfigError(f"preset {origin}: frames_as must be one of {_FRAMES_AS}")
+    repeat = preset.get("frames_per_keyframe", 1)
+    if not (isinstance(repeat, int) and not isinstance(repeat, bool) and 1 <= repeat <= 4):
+        raise ConfigError(f"preset {origin}: frames_per_keyframe must be an int from 1 to 4, got {repeat!r}")
+    for key in ("model_types", "processor_classes"):
+        names = preset.get(key, [])
+        if not (isinstance(names, list) and all(isinstance(name, str) and name for name in names)):
+            raise ConfigError(f"preset {origin}: {key} must be a list of names, got {names!r}")
     frame_size = preset.get("frame_size")
     if frame_size is not None and not _is_size(frame_size):
         raise ConfigError(f"preset {origin}: frame_size must be null or an int >= 16, got {frame_size!r}")

@@ -15,69 +15,23 @@ from ..config import SeeTrekConfig
 from ..errors import ConfigError, InputError, MissingDependencyError, SeeTrekError
 from ..pipeline.module import SeeTrek
 from ..encoding.presets import config_from_preset, load_preset
-from ..encoding.prompt import build_prompt
 from ..pipeline.results import SeeTrekResult
+from .families import preset_for_processor
+from .messages import build_messages
+from .timing import seconds_per_temporal_patch, video_metadata
 
 try:
-    from transformers import AutoProcessor, BatchFeature, ProcessorMixin
+    from transformers import AutoConfig, AutoProcessor, BatchFeature, ProcessorMixin
 except ImportError as _error:
     raise MissingDependencyError(
         "seetrek_torch.hf needs transformers: pip install 'seetrek_torch[hf]'"
     ) from _error
 
-__all__ = ["SeeTrekProcessor", "SeeTrekBatch", "build_messages", "preset_for_processor", "answer_labels",
-           "PRESET_FILE", "CONFIG_FILE"]
+__all__ = ["SeeTrekProcessor", "SeeTrekBatch", "answer_labels", "PRESET_FILE", "CONFIG_FILE"]
 
 PRESET_FILE = "seetrek_preset.json"
 CONFIG_FILE = "seetrek_config.json"
 IGNORE_INDEX = -100  # the label transformers' losses skip
-
-# processor class (or a base of it) -> shipped preset of its model family
-_FAMILIES = {
-    "Qwen2_5_VLProcessor": "qwen2_5_vl",
-    "Qwen2VLProcessor": "qwen2_vl",
-    "LlavaOnevisionProcessor": "llava_onevision",
-    "InternVLProcessor": "internvl3",
-}
-
-
-def preset_for_processor(processor: Any) -> str:
-    """The shipped preset of a processor's model family; ``"default"`` for any other processor."""
-    for cls in type(processor).__mro__:
-        if cls.__name__ in _FAMILIES:
-            return _FAMILIES[cls.__name__]
-    return "default"
-
-
-def _prompt_text(result: Any, preset: dict, question: Optional[str]) -> str:
-    if question is None:
-        return result.prompt
-    if isinstance(result, SeeTrekResult):
-        return build_prompt(result.points, result.keyframe_indices.tolist(), question, preset)
-    return question  # a plain-frames fallback has no spatial sentences to keep
-
-
-def build_messages(result: Any, preset: dict, question: Optional[str] = None) -> list[dict]:
-    """One user turn: the keyframes, the BEV and 3D images, then the spatial prompt.
-
-    The keyframes are K ``{"type": "image", "image": (3, H, W) uint8}`` blocks, or one
-    ``{"type": "video", "video": (K, 3, H, W) uint8}`` block when ``preset["frames_as"] == "video"``;
-    the tensors are the result's own, unchanged.
-
-    Args:
-        result: a SeeTrekResult, or a ``UniformFrames`` fallback (keyframes only).
-        preset: a loaded preset (see :func:`~seetrek_torch.encoding.presets.load_preset`).
-        question: None keeps ``result.prompt``; a question rebuilds the prompt with it.
-    """
-    frames = result.keyframes
-    if preset.get("frames_as", "images") == "video":
-        content = [{"type": "video", "video": frames}]
-    else:
-        content = [{"type": "image", "image": frame} for frame in frames.unbind(0)]
-    content += [{"type": "image", "image": image} for image in result.images()[frames.shape[0]:]]
-    content.append({"type": "text", "text": _prompt_text(result, preset, question)})
-    return [{"role": "user", "content": content}]
-
 
 def answer_labels(input_ids: torch.Tensor, attention_mask: torch.Tensor, answer_ids: Sequence[Sequence[int]]) -> torch.Tensor:
     """Labels for supervised fine-tuning: each row's answer tokens, IGNORE_INDEX (-100) elsewhere.
@@ -138,24 +92,32 @@ class SeeTrekProcessor:
     once, itself). Several videos make one padded batch: padded on the left for ``generate()``, on the
     tokenizer's side when answers are given (training).
 
+    Where the keyframes go in as a video, the processor gets their true times: ``video_metadata`` (the source
+    fps, the keyframes' source frame numbers, the source's length) with ``do_sample_frames=False``, so that
+    Qwen3-VL writes each keyframe's timestamp, and a ``second_per_grid_ts`` output (Qwen2.5-VL's seconds per
+    temporal patch) is set from the keyframes' times (:func:`~seetrek_torch.hf.timing.seconds_per_temporal_patch`).
+
     Args:
-        processor: a transformers ``ProcessorMixin`` with an image processor and a chat template:
-            Qwen2.5-VL, Qwen2-VL, LLaVA-OneVision and InternVL have presets; any other processor that
-            takes ``images=`` uses ``"default"``.
+        processor: a transformers ``ProcessorMixin`` with an image processor and a chat template: the
+            families in ``transforms/`` have presets; any other processor that takes ``images=`` uses
+            ``"default"``.
         seetrek: the SeeTrek module; None builds one from the preset (its ``selection`` defaults).
-        preset: a preset name or path; None takes ``seetrek``'s, else the processor family's.
+        preset: a preset name or path; None takes ``seetrek``'s, else the family's
+            (:func:`~seetrek_torch.hf.preset_for_processor`).
         cache_dir: keep analyses in an :class:`~seetrek_torch.pipeline.cache.AnalysisCache` there.
+        model_type: the checkpoint's ``config.model_type``, which names the family where processor
+            classes are shared (LLaVA-OneVision-1.5's); ``from_pretrained`` reads it from the checkpoint.
     """
 
     def __init__(self, processor: Any, seetrek: Optional[SeeTrek] = None, preset: Optional[Union[str, Path]] = None,
-                 cache_dir: Optional[Union[str, os.PathLike]] = None) -> None:
+                 cache_dir: Optional[Union[str, os.PathLike]] = None, model_type: Optional[str] = None) -> None:
         if not isinstance(processor, ProcessorMixin) or getattr(processor, "image_processor", None) is None:
             raise ConfigError(f"processor must be a transformers ProcessorMixin with an image processor, "
                               f"got {type(processor).__name__}")
         if getattr(processor, "chat_template", None) is None:
             raise ConfigError(f"{type(processor).__name__} has no chat template; set processor.chat_template")
         if preset is None:
-            preset = seetrek.config.preset if seetrek is not None else preset_for_processor(processor)
+            preset = seetrek.config.preset if seetrek is not None else preset_for_processor(processor, model_type)
         self.preset = load_preset(preset)
         if seetrek is None:
             seetrek = SeeTrek(config_from_preset(preset))
@@ -223,14 +185,39 @@ class SeeTrekProcessor:
         clips = [b["video"] for content in blocks for b in content if b["type"] == "video"]
         # generation prompts are padded on the left, so that generate() continues every row at its end
         padding_side = "left" if answers is None else self.tokenizer.padding_side
-        kwargs = {**self.preset.get("processor_kwargs", {}), "padding": True, "padding_side": padding_side,
-                  **processor_kwargs}
+        kwargs = {**self.processor_kwargs(results), "padding": True, "padding_side": padding_side, **processor_kwargs}
+        bos = self.tokenizer.bos_token
+        if bos is not None and texts[0].startswith(bos):  # the template wrote it (Gemma 3): not twice
+            kwargs.setdefault("add_special_tokens", False)
         batch = self.processor(text=texts, images=images if any(images) else None, videos=clips or None,
                                return_tensors=return_tensors, **kwargs)
+        self._space_temporal_patches(batch, results)
         if answers is not None:
             ids = [self.tokenizer(reply, add_special_tokens=False)["input_ids"] for reply in replies]
             batch["labels"] = answer_labels(batch["input_ids"], batch["attention_mask"], ids)
         return batch
+
+    def processor_kwargs(self, results: Sequence[Any]) -> dict[str, Any]:
+        """The processor call's keyword arguments for ``results``: the preset's, then the keyframes' times.
+
+        A fresh dict each call (``apply_chat_template`` adds to the one it is given).
+        """
+        kwargs = dict(self.preset.get("processor_kwargs", {}))
+        if self.preset.get("frames_as") == "video":
+            repeat = self.preset.get("frames_per_keyframe", 1)
+            kwargs.update(video_metadata=[video_metadata(r, repeat) for r in results], do_sample_frames=False)
+        return kwargs
+
+    def _space_temporal_patches(self, batch: BatchFeature, results: Sequence[Any]) -> None:
+        """Set ``second_per_grid_ts`` (one value per video) from the keyframes' times, where the processor gives one."""
+        if "second_per_grid_ts" not in batch:
+            return
+        patch = self.processor.video_processor.temporal_patch_size
+        repeat = self.preset.get("frames_per_keyframe", 1)
+        steps = batch["second_per_grid_ts"]
+        ours = [seconds_per_temporal_patch(r, patch, repeat) for r in results]
+        values = [float(given) if step is None else step for step, given in zip(ours, steps)]
+        batch["second_per_grid_ts"] = torch.tensor(values, dtype=steps.dtype) if torch.is_tensor(steps) else values
 
     def _replies(self, conversations: list, prompts: list[str], answers: Sequence[str]) -> list[str]:
         """The text the chat template adds for each answer turn: the answer and the end-of-turn tokens."""
@@ -269,14 +256,25 @@ class SeeTrekProcessor:
                         cache_dir: Optional[Union[str, os.PathLike]] = None, **kwargs: Any) -> "SeeTrekProcessor":
         """Load a directory written by :meth:`save_pretrained`, or any checkpoint the processor loads from.
 
-        A checkpoint without See&Trek files gets its family's preset. ``kwargs`` go to
-        ``AutoProcessor.from_pretrained``.
+        A checkpoint without See&Trek files gets its family's preset, by its model type where it has a model
+        config. ``kwargs`` go to ``AutoProcessor.from_pretrained``.
         """
         processor = AutoProcessor.from_pretrained(path, **kwargs)
         preset_file = Path(path) / PRESET_FILE
         if not preset_file.is_file():
-            return cls(processor, seetrek=seetrek, cache_dir=cache_dir)
+            return cls(processor, seetrek=seetrek, cache_dir=cache_dir, model_type=_model_type(path, kwargs))
         if seetrek is None:
             settings = json.loads((Path(path) / CONFIG_FILE).read_text(encoding="utf-8"))
             seetrek = SeeTrek(SeeTrekConfig(**settings, preset=str(preset_file)))
         return cls(processor, seetrek=seetrek, preset=preset_file, cache_dir=cache_dir)
+
+
+def _model_type(path: Union[str, os.PathLike], kwargs: dict) -> Optional[str]:
+    """The checkpoint's ``config.model_type``; None where it has no model config (a processor saved alone)."""
+    try:
+        return AutoConfig.from_pretrained(path, **{k: v for k, v in kwargs.items() if k in _CONFIG_KWARGS}).model_type
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+_CONFIG_KWARGS = ("revision", "token", "local_files_only", "trust_remote_code", "cache_dir")

@@ -1,0 +1,53 @@
+"""The keyframes' true times for processors that take them as one video: video metadata, seconds per temporal patch.
+
+Without them a transformers video processor assumes 24 fps and frames 0..K-1: Qwen2.5-VL's temporal
+positions then say the whole walk took a third of a second, Qwen3-VL's timestamps count tenths of seconds.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Optional
+
+import torch
+
+__all__ = ["keyframe_times", "video_metadata", "seconds_per_temporal_patch"]
+
+
+def _source(result: Any) -> tuple[float, int]:
+    """(fps, frame count) of the video a SeeTrekResult or a plain-frames fallback came from."""
+    analysis = getattr(result, "analysis", None)
+    source = analysis if analysis is not None else result
+    return float(source.fps), int(source.num_frames)
+
+
+def keyframe_times(result: Any, repeat: int = 1) -> torch.Tensor:
+    """(K * repeat,) float64 seconds of the frames of the keyframes' video block, each keyframe ``repeat`` times."""
+    fps, _ = _source(result)
+    return result.keyframe_indices.repeat_interleave(repeat).double() / fps
+
+
+def video_metadata(result: Any, repeat: int = 1) -> dict[str, Any]:
+    """transformers' video metadata of the keyframes' video block (``video_metadata=`` of a processor call).
+
+    Returns:
+        ``fps`` of the source, ``frames_indices``: the source frame number of every frame of the block (each
+        keyframe ``repeat`` times), ``total_num_frames`` and ``duration`` (seconds) of the source.
+    """
+    fps, num_frames = _source(result)
+    indices = result.keyframe_indices.repeat_interleave(repeat).tolist()
+    return {"fps": fps, "frames_indices": indices, "total_num_frames": num_frames, "duration": num_frames / fps}
+
+
+def seconds_per_temporal_patch(result: Any, patch: int, repeat: int = 1) -> Optional[float]:
+    """Qwen2.5-VL's ``second_per_grid_ts`` of the keyframes' video block; None for a block of one patch.
+
+    Its temporal positions are evenly spaced, one step per ``patch`` frames; the step is the time from the
+    first patch to the last over their count, each patch at the mean time of its frames (the processor pads
+    the block with its last frame to whole patches).
+    """
+    times = keyframe_times(result, repeat)
+    times = torch.cat([times, times[-1:].expand((-times.numel()) % patch)])
+    centres = times.reshape(-1, patch).mean(dim=1)
+    if centres.numel() < 2:
+        return None
+    return float((centres[-1] - centres[0]) / (centres.numel() - 1))
