@@ -74,10 +74,13 @@ def _add_settings(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--detector", default=None, help=f"'yolo26n' or a YOLO .onnx path ({defaults.detector})")
     parser.add_argument("--profile", choices=sorted(PROFILES), default="paper",
                         help="'paper' (the paper's settings) or 'fast' (see seetrek_torch.config.PROFILES)")
+    parser.add_argument("--objects", action="store_true", default=None,
+                        help="beyond the paper: place the detected objects in 3D, on the plots and in the prompt")
 
 
 def _settings(args: argparse.Namespace) -> dict:
-    given = {name: getattr(args, name) for name in ("interval", "keyframes", "selection", "intrinsics", "detector")}
+    given = {name: getattr(args, name)
+             for name in ("interval", "keyframes", "selection", "intrinsics", "detector", "objects")}
     return {**PROFILES[args.profile], **{name: value for name, value in given.items() if value is not None}}
 
 
@@ -90,7 +93,12 @@ def _run(argv: Sequence[str]) -> int:
     parser.add_argument("--out", required=True, type=Path, help="output directory (one folder per video)")
     _add_settings(parser)
     parser.add_argument("--question", default=None, help="question appended to the prompt")
+    parser.add_argument("--poses", type=Path, default=None,
+                        help="known camera-to-world poses in metres for the one VIDEO: a TUM file (seconds from the "
+                             "video's start) or a folder of per-frame 4x4 text files (ScanNet's pose/)")
     args = parser.parse_args(argv)
+    if args.poses is not None and len(args.videos) != 1:
+        parser.error(f"--poses belongs to one video, got {len(args.videos)}")
 
     from .pipeline.module import SeeTrek
 
@@ -103,7 +111,7 @@ def _run(argv: Sequence[str]) -> int:
     for video in args.videos:
         out_dir = args.out / Path(video).stem
         try:
-            write_outputs(model(video, question=args.question), out_dir)
+            write_outputs(model(video, question=args.question, poses=args.poses), out_dir)
         except SeeTrekError as exc:
             failures += 1
             print(f"seetrek: error: {video}: {exc}", file=sys.stderr)

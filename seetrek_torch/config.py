@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Optional
 
 from .errors import ConfigError
@@ -69,6 +69,9 @@ class SeeTrekConfig:
         chunk_size: sampled frames decoded and processed together.
         preset: name or path of a preset in ``transforms/`` (prompt sentences and image options).
         show_progress: draw a progress bar over frames.
+        objects: beyond the paper: place the detected objects in 3D and merge them into instances
+            (``VideoAnalysis.objects``), mark them on the plots and list them in the prompt. Off by default:
+            the paper's method.
     """
 
     interval: int = 4
@@ -93,6 +96,7 @@ class SeeTrekConfig:
     chunk_size: int = 8
     preset: str = "default"
     show_progress: bool = False
+    objects: bool = False
 
     def __post_init__(self) -> None:
         checks = [
@@ -115,6 +119,7 @@ class SeeTrekConfig:
             (self.decoder_threads is None or (isinstance(self.decoder_threads, int) and self.decoder_threads >= 1),
              "decoder_threads must be None or an int >= 1"),
             (isinstance(self.feature_thread, bool), "feature_thread must be a bool"),
+            (isinstance(self.objects, bool), "objects must be a bool"),
             (self.detector_threads is None or (isinstance(self.detector_threads, int) and self.detector_threads >= 1),
              "detector_threads must be None or an int >= 1"),
         ]
@@ -140,5 +145,5 @@ class SeeTrekConfig:
     def analysis_key(self) -> dict:
         """The settings that change a VideoAnalysis (for caching): everything but selection/drawing."""
         names = ("interval", "detector", "detector_size", "confidence", "iou", "detection_stride", "intrinsics",
-                 "fov_degrees", "odometry_width", "max_features", "scale")
+                 "fov_degrees", "odometry_width", "max_features", "scale", "objects")
         return {name: getattr(self, name) for name in names}

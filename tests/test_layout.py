@@ -18,6 +18,7 @@ LAYERS = (
     ("runtime",),
     ("video",),
     ("semantics", "geometry"),  # side by side: neither imports the other
+    ("objects",),  # detections placed with the odometry's points
     ("encoding",),
     ("pipeline",),
     ("collate", "hf"),  # the torch and transformers deliveries; a collator may hand over to a processor
@@ -104,8 +105,8 @@ def test_imports_point_down_the_layers():
 
 def test_every_folder_and_module_says_what_it_holds():
     folders = [path for path in PACKAGE.iterdir() if path.is_dir() and not path.name.startswith(("_", "."))]
-    assert {path.name for path in folders} >= {"runtime", "video", "semantics", "geometry", "encoding", "pipeline",
-                                               "hf", "distributed", "testing"}
+    assert {path.name for path in folders} >= {"runtime", "video", "semantics", "geometry", "objects", "encoding",
+                                               "pipeline", "hf", "distributed", "testing"}
     for folder in folders:
         init = folder / "__init__.py"
         assert init.exists(), folder

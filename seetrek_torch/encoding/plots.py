@@ -15,9 +15,23 @@ from mpl_toolkits.mplot3d.art3d import Line3DCollection
 
 from .colors import viridis
 
-__all__ = ["render_bev", "render_trajectory_3d"]
+__all__ = ["render_bev", "render_trajectory_3d", "object_labels"]
 
 _DPI = 100
+
+
+def object_labels(objects: Sequence) -> list[str]:
+    """``"cat 1"``, ``"cat 2"``, ``"cup 1"``...: each instance's class, numbered per class in order (as in the prompt)."""
+    numbers: dict[str, int] = {}
+    labels = []
+    for instance in objects:
+        numbers[instance.label] = numbers.get(instance.label, 0) + 1
+        labels.append(f"{instance.label} {numbers[instance.label]}")
+    return labels
+
+
+def _object_points(objects: Sequence) -> np.ndarray:
+    return np.array([o.position.double().numpy() for o in objects]).reshape(-1, 3)
 
 
 def _figure(size: tuple[int, int]) -> Figure:
@@ -55,6 +69,7 @@ def render_bev(
     keyframes: torch.Tensor,
     size: tuple[int, int],
     plane: str = "xz",
+    objects: Sequence = (),
 ) -> torch.Tensor:
     """Top-down view of the camera path.
 
@@ -64,6 +79,7 @@ def render_bev(
         keyframes: (K,) long positions into the M frames to mark and label.
         size: (H, W) of the image.
         plane: ``"xz"`` (ground plane, forward up the page) or ``"xy"`` (the paper's literal X-Y plot).
+        objects: object instances (``.label``, ``.position`` in the frame of ``positions``) to mark and label.
 
     Returns:
         (3, H, W) uint8 RGB.
@@ -80,6 +96,12 @@ def render_bev(
     ax.scatter(u[k], v[k], c=colors[k], s=60, edgecolors="black", zorder=3)
     for i in k:
         ax.annotate(str(frame_numbers[i]), (u[i], v[i]), textcoords="offset points", xytext=(5, 5), fontsize=8)
+    if len(objects):
+        o = _object_points(objects)
+        ou, ov = (o[:, 0], o[:, 2]) if plane == "xz" else (o[:, 0], o[:, 1])
+        ax.scatter(ou, ov, marker="s", c="white", s=50, edgecolors="black", linewidths=1.5, zorder=4)
+        for label, x, y in zip(object_labels(objects), ou, ov):
+            ax.annotate(label, (x, y), textcoords="offset points", xytext=(6, -10), fontsize=9, fontweight="bold")
     ax.autoscale()
     ax.set_aspect("equal", adjustable="datalim")
     ax.margins(0.1)
@@ -91,7 +113,8 @@ def render_bev(
 
 
 def render_trajectory_3d(
-    positions: torch.Tensor, frame_numbers: Sequence[int], keyframes: torch.Tensor, size: tuple[int, int]
+    positions: torch.Tensor, frame_numbers: Sequence[int], keyframes: torch.Tensor, size: tuple[int, int],
+    objects: Sequence = (),
 ) -> torch.Tensor:
     """3D view of the camera path, up pointing up (the camera's -y).
 
@@ -110,7 +133,15 @@ def render_trajectory_3d(
     ax.scatter(x[k], y[k], z[k], c=colors[k], s=40, edgecolors="black", depthshade=False)
     for i in k:
         ax.text(x[i], y[i], z[i], str(frame_numbers[i]), fontsize=7)
-    lo, hi = points.min(0), points.max(0)
+    extent = points
+    if len(objects):
+        o = _object_points(objects)
+        ox, oy, oz = o[:, 0], o[:, 2], -o[:, 1]
+        ax.scatter(ox, oy, oz, marker="s", c="white", s=40, edgecolors="black", linewidths=1.5, depthshade=False)
+        for label, a, b, c in zip(object_labels(objects), ox, oy, oz):
+            ax.text(a, b, c, label, fontsize=8, fontweight="bold")
+        extent = np.r_[points, np.c_[ox, oy, oz]]
+    lo, hi = extent.min(0), extent.max(0)
     centre, half = (lo + hi) / 2, max(float((hi - lo).max()) / 2, 1e-3) * 1.1
     ax.set_xlim(centre[0] - half, centre[0] + half)
     ax.set_ylim(centre[1] - half, centre[1] + half)

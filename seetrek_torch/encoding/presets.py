@@ -2,7 +2,9 @@
 
 A preset is a JSON object:
 
-- ``prompt`` (required): the sentences of the paper's listing and the point format.
+- ``prompt`` (required): the sentences of the paper's listing and the point format; beyond the paper,
+  ``objects``, ``object_format`` and ``points_metric`` (for ``objects=True`` and known poses; defaults in
+  :data:`seetrek_torch.encoding.prompt.OBJECT_SENTENCES`).
 - ``frames_as``: ``"images"`` (K image blocks) or ``"video"`` (one video block of K frames).
 - ``frames_per_keyframe``: with ``"video"``, how many times each keyframe is repeated in the video block
   (default 1). A family whose video patches merge consecutive frames (Qwen3-VL: 2) gets each keyframe as
@@ -32,6 +34,7 @@ from ..errors import ConfigError
 __all__ = ["load_preset", "available_presets", "config_from_preset"]
 
 _PROMPT_KEYS = ("universal", "trajectory", "points", "point_format", "point_separator")
+_OBJECT_PROMPT_KEYS = ("objects", "object_format", "points_metric")  # optional
 _FRAMES_AS = ("images", "video")
 _KEYS = (
     "name", "description", "prompt", "frames_as", "frames_per_keyframe", "frame_size", "plot_size", "selection",
@@ -67,6 +70,13 @@ def _validate(preset: Any, origin: str) -> dict[str, Any]:
         prompt["point_format"].format(frame=0, x=0.0, y=0.0, z=0.0)
     except (KeyError, IndexError, ValueError) as exc:
         raise ConfigError(f"preset {origin}: point_format may use only {{frame}}, {{x}}, {{y}}, {{z}}: {exc}") from exc
+    if any(not isinstance(prompt.get(k, ""), str) for k in _OBJECT_PROMPT_KEYS):
+        raise ConfigError(f"preset {origin}: prompt keys {list(_OBJECT_PROMPT_KEYS)} must be strings")
+    try:
+        prompt.get("object_format", "").format(label="cat", number=1, x=0.0, y=0.0, z=0.0)
+    except (KeyError, IndexError, ValueError) as exc:
+        raise ConfigError(f"preset {origin}: object_format may use only {{label}}, {{number}}, {{x}}, {{y}}, {{z}}: "
+                          f"{exc}") from exc
     if preset.get("frames_as", "images") not in _FRAMES_AS:
         raise ConfigError(f"preset {origin}: frames_as must be one of {_FRAMES_AS}")
     repeat = preset.get("frames_per_keyframe", 1)

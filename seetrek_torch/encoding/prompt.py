@@ -1,4 +1,8 @@
-"""The paper's text prompt: frame-number, trajectory and points sentences, the points, the question."""
+"""The paper's text prompt: frame-number, trajectory and points sentences, the points, the question.
+
+Beyond the paper, opt-in: one line per object instance, in the points' format and normalisation, and the
+points in metres where known poses gave them.
+"""
 
 from __future__ import annotations
 
@@ -6,22 +10,45 @@ from typing import Any, Optional, Sequence
 
 import torch
 
-__all__ = ["normalized_points", "format_points", "build_prompt"]
+__all__ = ["trajectory_scale", "normalized_points", "format_points", "object_entries", "format_objects", "build_prompt",
+           "OBJECT_SENTENCES"]
+
+# the preset "prompt" keys of the objects' and metric sentences, with the wording used where a preset has none
+OBJECT_SENTENCES = {
+    "objects": "Objects seen in the video, at their positions in the same coordinates as the points:",
+    "object_format": "{label} {number}: ({x:.2f}, {y:.2f}, {z:.2f})",
+    "points_metric": "Points represent the camera's positions in metres.",
+}
 
 
-def normalized_points(positions: torch.Tensor, keyframes: torch.Tensor) -> torch.Tensor:
-    """Keyframe positions scaled so the largest |coordinate| of the whole trajectory is 1.
+def trajectory_scale(positions: torch.Tensor, units: str = "relative") -> float:
+    """The factor of the prompt's coordinates: 1 / the largest |coordinate| of the path, 1 in metres.
+
+    Args:
+        positions: (M, 3) camera centres relative to the first sampled camera.
+        units: ``"relative"`` (odometry) or ``"metres"`` (known poses: coordinates stay metres).
+
+    Returns:
+        0 when a relative path never moved.
+    """
+    if units == "metres":
+        return 1.0
+    extent = float(positions.abs().max()) if positions.numel() else 0.0
+    return 1.0 / extent if extent > 1e-9 else 0.0
+
+
+def normalized_points(positions: torch.Tensor, keyframes: torch.Tensor, units: str = "relative") -> torch.Tensor:
+    """Keyframe positions times :func:`trajectory_scale`: the largest |coordinate| of the whole trajectory is 1.
 
     Args:
         positions: (M, 3) camera centres relative to the first sampled camera.
         keyframes: (K,) long positions into the M frames.
+        units: as for :func:`trajectory_scale`.
 
     Returns:
         (K, 3) float32; all zeros when the camera never moved.
     """
-    extent = positions.abs().max() if positions.numel() else torch.tensor(0.0)
-    scale = 1.0 / float(extent) if float(extent) > 1e-9 else 0.0
-    return (positions[keyframes].double() * scale).float()
+    return (positions[keyframes].double() * trajectory_scale(positions, units)).float()
 
 
 def format_points(points: torch.Tensor, frame_numbers: Sequence[int], preset: dict[str, Any]) -> str:
@@ -34,9 +61,43 @@ def format_points(points: torch.Tensor, frame_numbers: Sequence[int], preset: di
     return spec["point_separator"].join(entries)
 
 
-def build_prompt(points: torch.Tensor, frame_numbers: Sequence[int], question: Optional[str], preset: dict[str, Any]) -> str:
-    """``universal + trajectory + points sentence + points + "\\n" + question`` (the paper's listing)."""
-    spec = preset["prompt"]
-    sentences = " ".join([spec["universal"], spec["trajectory"], spec["points"]])
+def object_entries(objects: Optional[Sequence[Any]], positions: torch.Tensor, units: str) -> Optional[list]:
+    """``(label, (3,) position)`` of each instance in the prompt's coordinates (:func:`trajectory_scale`); None
+    when objects were not asked for."""
+    if objects is None:
+        return None
+    scale = trajectory_scale(positions, units)
+    return [(o.label, (o.position.double() * scale).float()) for o in objects]
+
+
+def format_objects(objects: Sequence[tuple[str, torch.Tensor]], preset: dict[str, Any]) -> list[str]:
+    """One line per ``(label, (3,) position)``, numbered per class in order: ``cat 1: (0.40, 0.05, 1.20)``."""
+    spec = {**OBJECT_SENTENCES, **preset["prompt"]}
+    numbers: dict[str, int] = {}
+    lines = []
+    for label, position in objects:
+        numbers[label] = numbers.get(label, 0) + 1
+        x, y, z = (float(v) for v in position)
+        lines.append(spec["object_format"].format(label=label, number=numbers[label], x=x, y=y, z=z))
+    return lines
+
+
+def build_prompt(points: torch.Tensor, frame_numbers: Sequence[int], question: Optional[str], preset: dict[str, Any],
+                 objects: Optional[Sequence[tuple[str, torch.Tensor]]] = None, units: str = "relative") -> str:
+    """``universal + trajectory + points sentence + points + "\\n" + question`` (the paper's listing).
+
+    Args:
+        points, frame_numbers: the keyframes' positions (as :func:`normalized_points` gives them) and numbers.
+        question: appended after a newline, if any.
+        preset: its ``prompt`` sentences (and, for objects and metres, those of :data:`OBJECT_SENTENCES`).
+        objects: ``(label, (3,) position)`` per instance, in the points' coordinates; each gets a line
+            after the points, under the preset's ``objects`` sentence. None: the paper's prompt.
+        units: ``"metres"`` says so in place of the relative points sentence.
+    """
+    spec = {**OBJECT_SENTENCES, **preset["prompt"]}
+    points_sentence = spec["points_metric"] if units == "metres" else spec["points"]
+    sentences = " ".join([spec["universal"], spec["trajectory"], points_sentence])
     text = f"{sentences} {format_points(points, frame_numbers, preset)}"
+    if objects:
+        text = "\n".join([text, spec["objects"], *format_objects(objects, preset)])
     return f"{text}\n{question}" if question else text

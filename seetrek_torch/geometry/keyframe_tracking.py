@@ -56,9 +56,12 @@ class Track:
     support: float = 0.0  # epipolar MSAC of its PnP poses on all matches since the tracks split
     explained: bool = False  # its points of known depth gave the pose of the last frame
     poses: list[Pose] = field(default_factory=list)
+    frames: int = 0  # frames this reading has moved through
+    # (frame, (P, 3) float32 world points) of each keyframe with triangulated depths, as it was made
+    points: list[tuple[int, torch.Tensor]] = field(default_factory=list)
 
     def fork(self) -> "Track":
-        return replace(self, poses=list(self.poses))
+        return replace(self, poses=list(self.poses), points=list(self.points))
 
 
 @dataclass
@@ -132,11 +135,23 @@ class KeyframeTracker:
     def _new_keyframe(self, track: Track, keypoints, descriptors, depths: Optional[torch.Tensor] = None) -> None:
         if depths is None:
             depths = torch.full((keypoints.shape[0],), float("nan"), dtype=torch.float64)
+        else:
+            self._keep_points(track, keypoints, depths)
         track.keyframe = Keyframe(keypoints, descriptors, track.rotation, track.center, depths)
         track.relative = None
 
+    def _keep_points(self, track: Track, keypoints: torch.Tensor, depths: torch.Tensor) -> None:
+        """Note the new keyframe's points of known depth in world coordinates, for lifting detections to 3D."""
+        known = torch.isfinite(depths)
+        if not bool(known.any()):
+            return
+        rays = self._bearings(keypoints[known])
+        in_camera = rays * (depths[known] / rays[:, 2])[:, None]  # depths are z in the keyframe's camera
+        track.points.append((track.frames, (in_camera @ track.rotation.T + track.center).float()))
+
     def _result(self, track: Track, status: StepStatus) -> None:
         track.poses.append((track.rotation, track.center, status))
+        track.frames += 1
 
     def _hold(self, track: Track, keypoints, descriptors) -> None:
         track.held += 1

@@ -103,6 +103,14 @@ class Odometry:
         rotations, centers, status = zip(*poses)
         return torch.stack(rotations), torch.stack(centers), torch.tensor([int(s) for s in status], dtype=torch.int8)
 
+    def points(self) -> list[tuple[int, torch.Tensor]]:
+        """The triangulated points of the kept reading: ``(frame, (P, 3) float32 world points)`` per keyframe.
+
+        ``frame`` is the keyframe's place among the frames given to :meth:`update`; the points are in the
+        frame and scale of :meth:`trajectory` (relative scale: they scale with the path).
+        """
+        return list(self._leader().points)
+
     def _leader(self) -> Track:
         """The track of most support since the split (the first on ties: the two-view winner)."""
         return max(self._tracks, key=lambda track: track.support)

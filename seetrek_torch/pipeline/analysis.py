@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+import warnings
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import nullcontext
@@ -16,8 +17,12 @@ from ..errors import VideoReadError
 from ..geometry.features import BinaryFeatures
 from ..video.grey import odometry_size
 from ..geometry.intrinsics import parse_intrinsics, scale_intrinsics
-from ..geometry.odometry import Odometry
+from ..geometry.alignment import similarity_alignment
+from ..geometry.known_poses import PosesInput, sampled_poses
+from ..geometry.odometry import Odometry, StepStatus
+from ..objects.scene import find_objects, moved_objects
 from ..runtime.threads import available_cores, prefetch, torch_threads
+from ..semantics.boxes import Boxes
 from .results import VideoAnalysis
 
 __all__ = ["CameraTracker", "track_camera", "analyze_source"]
@@ -100,8 +105,9 @@ def track_camera(source, config: SeeTrekConfig) -> tuple[torch.Tensor, CameraTra
     return torch.cat(indices).long(), tracker
 
 
-def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeatures, progress=None) -> VideoAnalysis:
-    """Detect classes and track the camera over every ``config.interval``-th frame of ``source``.
+def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeatures, progress=None,
+                   poses: Optional[PosesInput] = None) -> VideoAnalysis:
+    """Detect objects and track the camera over every ``config.interval``-th frame of ``source``.
 
     Three stages overlap: a reader thread decodes ahead, detector threads run onnxruntime on the
     chunks, and the calling thread runs odometry meanwhile (both release the GIL in their kernels).
@@ -116,6 +122,9 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
         detector: a :class:`~seetrek_torch.semantics.detector.Detector`.
         features: the odometry feature extractor.
         progress: optional tqdm-like bar, advanced by source frames.
+        poses: known camera-to-world poses in metres (:func:`~seetrek_torch.geometry.known_poses.sampled_poses`)
+            instead of the odometry's path; the odometry then runs only for the points that place objects
+            (``config.objects``), and its path is aligned onto the given one (similarity) to carry them over.
     """
     limit_malloc_arenas()  # before the reader and detector threads make their first allocations
     workers = config.detector_threads or available_cores()
@@ -124,12 +133,14 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
     indices, detections = [], deque()
     class_sets: list[frozenset] = []
     detection_counts: list[int] = []
+    frame_boxes: list[tuple] = []  # (sampled position, xyxy, scores, names) of each frame with boxes
     detected: list[bool] = []
     sampled = 0
+    tracking = poses is None or config.objects
     timer = {"odometry": 0.0, "features": 0.0, "detector": 0.0, "wait_detector": 0.0, "wait_reader": 0.0}
 
     def collect(pending: tuple) -> None:
-        """Class sets and detection counts of one chunk: its detected frames' from the future, none for the rest."""
+        """Boxes, class sets and detection counts of one chunk: its detected frames' from the future, none for the rest."""
         count, first, future = pending
         found = []
         if future is not None:
@@ -140,9 +151,12 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
         ran = [False] * count
         ran[first::config.detection_stride] = [True] * len(found)
         results = iter(found)
-        names = [next(results) if flag else [] for flag in ran]
-        class_sets.extend(frozenset(n) for n in names)
-        detection_counts.extend(len(n) for n in names)
+        for flag in ran:
+            xyxy, scores, names = next(results) if flag else (None, None, [])
+            if names:
+                frame_boxes.append((len(class_sets), xyxy, scores, names))
+            class_sets.append(frozenset(names))
+            detection_counts.append(len(names))
         detected.extend(ran)
 
     start = time.perf_counter()
@@ -152,7 +166,8 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
         (progress if progress is not None else nullcontext()),
         ThreadPoolExecutor(workers, thread_name_prefix="seetrek-detect") as detect,
         prefetch(_sampled_chunks(source, config, tracker.size, progress), depth=2) as decoded,
-        _feature_stage(_described(decoded, tracker, timer), config.feature_thread) as chunks,
+        _feature_stage(_described(decoded, tracker, timer) if tracking else _undescribed(decoded),
+                       config.feature_thread) as chunks,
     ):
         while True:
             waited, described = time.perf_counter(), timer["features"]
@@ -166,11 +181,12 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
             # the chunk's frames at sampled positions that are multiples of the detection stride
             first = -sampled % config.detection_stride
             picked = frames[first::config.detection_stride]
-            future = detect.submit(_timed, detector.class_names, picked) if len(picked) else None
+            future = detect.submit(_timed, detector.labelled, picked) if len(picked) else None
             detections.append((frames.shape[0], first, future))
             sampled += frames.shape[0]
             began = time.perf_counter()
-            tracker.track(found)
+            if tracking:
+                tracker.track(found)
             timer["odometry"] += time.perf_counter() - began
             indices.append(chunk_indices)
             if len(indices) % _TRIM_EVERY == 0:
@@ -182,10 +198,22 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
             collect(detections.popleft())
     if not indices:
         raise _no_frames(source)
+    frame_indices = torch.cat(indices).long()
+    boxes = Boxes.of_frames(frame_boxes)
+    objects = None
+    if tracking:
+        rotations, centers, status = tracker.poses()
+        if config.objects:
+            objects = find_objects(boxes, rotations, centers, status != int(StepStatus.HELD), tracker.odometry.points(),
+                                   tracker.intrinsics, frame_indices, info.name)
+    if poses is not None:
+        known_rotations, known_centers, known = sampled_poses(poses, frame_indices, info.fps, info.num_frames)
+        if objects is not None:
+            objects = _onto_known_poses(objects, centers, status, known_centers, known, info.name)
+        rotations, centers, status = known_rotations, known_centers, _known_status(known)
     timer["total"] = time.perf_counter() - start
-    rotations, centers, status = tracker.poses()
     return VideoAnalysis(
-        frame_indices=torch.cat(indices).long(),
+        frame_indices=frame_indices,
         positions=centers,
         rotations=rotations,
         step_status=status,
@@ -196,8 +224,37 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
         intrinsics=tracker.intrinsics,
         detected=torch.tensor(detected, dtype=torch.bool),
         detection_counts=torch.tensor(detection_counts, dtype=torch.long),
+        boxes=boxes,
+        objects=objects,
+        units="relative" if poses is None else "metres",
         timings=timer,
     )
+
+
+def _undescribed(decoded):
+    """The decoded chunks without keypoints, for an analysis whose poses are given."""
+    for chunk_indices, frames, _ in decoded:
+        yield chunk_indices, frames, None
+
+
+def _known_status(known: torch.Tensor) -> torch.Tensor:
+    """Status of given poses: the first known frame FIRST, the other known ones TRACKED, the rest HELD."""
+    status = torch.where(known, int(StepStatus.TRACKED), int(StepStatus.HELD)).to(torch.int8)
+    status[int(known.nonzero()[0])] = int(StepStatus.FIRST)
+    return status
+
+
+def _onto_known_poses(objects: list, centers: torch.Tensor, status: torch.Tensor, known_centers: torch.Tensor,
+                      known: torch.Tensor, name: str) -> list:
+    """The objects carried from the odometry's frame onto the given poses' by the similarity that aligns the paths."""
+    both = known & (status != int(StepStatus.HELD))
+    if int(both.sum()) >= 3:
+        scale, rotation, translation = similarity_alignment(centers[both], known_centers[both])
+        if scale > 0:
+            return moved_objects(objects, scale, rotation, translation)
+    warnings.warn(f"{name}: the odometry's path does not move enough to be aligned to the given poses; "
+                  "it has no objects", stacklevel=3)
+    return []
 
 
 def _feature_stage(described, in_thread: bool):

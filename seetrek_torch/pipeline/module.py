@@ -14,10 +14,11 @@ from ..runtime.cpu import kernel_mode
 from ..semantics.detector import Detector
 from ..encoding.markers import draw_markers
 from ..errors import InputError
+from ..geometry.known_poses import PosesInput
 from ..geometry.features import BinaryFeatures
 from ..encoding.plots import render_bev, render_trajectory_3d
 from ..encoding.presets import load_preset
-from ..encoding.prompt import build_prompt, normalized_points
+from ..encoding.prompt import build_prompt, normalized_points, object_entries
 from ..encoding.resize import fit_long_side
 from .results import SeeTrekResult, VideoAnalysis
 from ..semantics.selection import select_keyframes, valid_mask
@@ -68,10 +69,18 @@ class SeeTrek(torch.nn.Module):
 
         return tqdm(total=source.info.num_frames, unit="frame", desc=source.info.name, leave=False)
 
-    def analyze(self, video: Any) -> VideoAnalysis:
-        """The question-independent analysis of ``video`` (cacheable, see VideoAnalysis.to_dict)."""
+    def analyze(self, video: Any, poses: Optional[PosesInput] = None) -> VideoAnalysis:
+        """The question-independent analysis of ``video`` (cacheable, see VideoAnalysis.to_dict).
+
+        Args:
+            video: a path or a uint8 (T, 3, H, W) tensor.
+            poses: known camera-to-world poses in metres instead of the odometry's path: a TUM file
+                (timestamps in seconds from the video's start), a (T, 4, 4) tensor per source frame, or a
+                folder of per-frame 4x4 text files (ScanNet's ``pose/``); see
+                :func:`~seetrek_torch.geometry.known_poses.sampled_poses`. The analysis is then in metres.
+        """
         with self._opened(video) as source:
-            return analyze_source(source, self.config, self.detector, self.features, self._progress(source))
+            return analyze_source(source, self.config, self.detector, self.features, self._progress(source), poses)
 
     def encode(
         self, video: Any, analysis: VideoAnalysis, question: Optional[str] = None, bounds: Optional[tuple] = None
@@ -94,20 +103,23 @@ class SeeTrek(torch.nn.Module):
         keyframes = draw_markers(fit_long_side(frames, self.preset.get("frame_size")), frame_numbers.tolist(), colors, radius)
         size = tuple(self.preset.get("plot_size") or keyframes.shape[-2:])
         all_numbers = analysis.frame_indices.tolist()
-        points = normalized_points(analysis.positions, chosen)
+        points = normalized_points(analysis.positions, chosen, analysis.units)
+        objects = analysis.objects or ()
+        entries = object_entries(analysis.objects, analysis.positions, analysis.units)
         return SeeTrekResult(
             keyframes=keyframes,
             keyframe_indices=frame_numbers,
-            bev=render_bev(analysis.positions, all_numbers, chosen, size, c.bev_plane),
-            trajectory_3d=render_trajectory_3d(analysis.positions, all_numbers, chosen, size),
+            bev=render_bev(analysis.positions, all_numbers, chosen, size, c.bev_plane, objects),
+            trajectory_3d=render_trajectory_3d(analysis.positions, all_numbers, chosen, size, objects),
             points=points,
-            prompt=build_prompt(points, frame_numbers.tolist(), question, self.preset),
+            prompt=build_prompt(points, frame_numbers.tolist(), question, self.preset, entries, analysis.units),
             analysis=analysis,
         )
 
-    def forward(self, video: Any, question: Optional[str] = None, bounds: Optional[tuple] = None) -> SeeTrekResult:
+    def forward(self, video: Any, question: Optional[str] = None, bounds: Optional[tuple] = None,
+                poses: Optional[PosesInput] = None) -> SeeTrekResult:
         with self._opened(video) as source:
-            return self.encode(source, self.analyze(source), question, bounds)
+            return self.encode(source, self.analyze(source, poses), question, bounds)
 
 
 def analyze_video(video: Any, interval: int = 4, intrinsics: Any = None, **overrides: Any) -> VideoAnalysis:

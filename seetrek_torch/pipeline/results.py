@@ -3,18 +3,22 @@
 from __future__ import annotations
 
 import base64
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
 import torch
 
+from ..encoding.png import decode_png, encode_png
 from ..errors import InputError
 from ..geometry.odometry import StepStatus
-from ..encoding.png import decode_png, encode_png
+from ..objects.instances import ObjectInstance
+from ..semantics.boxes import Boxes
 
-__all__ = ["VideoAnalysis", "SeeTrekResult", "ANALYSIS_VERSION"]
+__all__ = ["VideoAnalysis", "SeeTrekResult", "ANALYSIS_VERSION", "UNITS"]
 
-ANALYSIS_VERSION = 3  # 2: the detected mask; 3: detection counts
+UNITS = ("relative", "metres")
+ANALYSIS_VERSION = 4  # 2: the detected mask; 3: detection counts; 4: boxes, objects, units
 
 
 @dataclass
@@ -36,6 +40,11 @@ class VideoAnalysis:
             None means all.
         detection_counts: (M,) long number of detections (boxes) in each frame, 0 where no detection ran;
             what ``selection="authors"`` ranks frames by. None: not recorded (an analysis built by hand).
+        boxes: every box of the detected frames (:class:`~seetrek_torch.semantics.boxes.Boxes`: sampled
+            frame, ``xyxy`` in shown-frame pixels, score, class name); None: not recorded.
+        objects: the object instances in 3D (``objects=True``, :class:`~seetrek_torch.objects.instances.ObjectInstance`:
+            class, position in the frame and units of ``positions``, source frames seen in, score); None: not asked for.
+        units: ``"relative"`` (odometry: the path up to scale) or ``"metres"`` (known poses were given).
         timings: seconds spent per stage of the analysis pass (informative, not compared).
     """
 
@@ -50,6 +59,9 @@ class VideoAnalysis:
     intrinsics: torch.Tensor
     detected: Optional[torch.Tensor] = None
     detection_counts: Optional[torch.Tensor] = None
+    boxes: Optional[Boxes] = None
+    objects: Optional[list] = None
+    units: str = "relative"
     timings: dict = field(default_factory=dict, compare=False)
 
     def __post_init__(self) -> None:
@@ -63,6 +75,14 @@ class VideoAnalysis:
         if counts is not None and (counts.dtype != torch.long or tuple(counts.shape) != (m,)):
             raise InputError(f"VideoAnalysis: detection_counts must be None or a ({m},) long tensor, "
                              f"got {counts.dtype} {tuple(counts.shape)}")
+        if self.boxes is not None and len(self.boxes) and int(self.boxes.frame.max()) >= m:
+            raise InputError(f"VideoAnalysis: a box lies on sampled frame {int(self.boxes.frame.max())} of {m}")
+        if self.units not in UNITS:
+            raise InputError(f"VideoAnalysis: units must be one of {UNITS}, got {self.units!r}")
+
+    def object_counts(self) -> dict[str, int]:
+        """Object instances per class name (``objects=True``); empty when objects were not asked for."""
+        return dict(Counter(instance.label for instance in self.objects or []))
 
     @property
     def step_ok(self) -> torch.Tensor:
@@ -87,6 +107,9 @@ class VideoAnalysis:
             "intrinsics": self.intrinsics.tolist(),
             "detected": self.detected.tolist(),
             "detection_counts": None if self.detection_counts is None else self.detection_counts.tolist(),
+            "boxes": None if self.boxes is None else self.boxes.to_dict(),
+            "objects": None if self.objects is None else [instance.to_dict() for instance in self.objects],
+            "units": self.units,
             "timings": {k: float(v) for k, v in self.timings.items()},
         }
 
@@ -108,6 +131,9 @@ class VideoAnalysis:
             detected=torch.tensor(data["detected"], dtype=torch.bool).reshape(m),
             detection_counts=None if data["detection_counts"] is None
             else torch.tensor(data["detection_counts"], dtype=torch.long).reshape(m),
+            boxes=None if data["boxes"] is None else Boxes.from_dict(data["boxes"]),
+            objects=None if data["objects"] is None else [ObjectInstance.from_dict(o) for o in data["objects"]],
+            units=data["units"],
             timings=dict(data.get("timings", {})),
         )
 

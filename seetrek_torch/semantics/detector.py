@@ -181,6 +181,10 @@ class Detector:
                 found.append(one)
         return found
 
+    def labelled(self, frames: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor, list[str]]]:
+        """``(boxes (n, 4) float32 source pixels, scores (n,), n class names)`` of each of the ``(B, 3, H, W)`` frames."""
+        return [(one.boxes, one.scores, [self.class_name(c) for c in one.classes.tolist()]) for one in self.detect(frames)]
+
     def class_names(self, frames: torch.Tensor) -> list[list[str]]:
         """The class name of every detection in each of the ``(B, 3, H, W)`` uint8 RGB frames."""
         return [[self.class_name(c) for c in one.classes.tolist()] for one in self.detect(frames)]

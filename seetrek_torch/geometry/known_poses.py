@@ -1,0 +1,147 @@
+"""Camera poses given with a video (ScanNet, ARKitScenes, TUM-style scans record them): read and checked.
+
+Three forms, camera-to-world 4x4 in metres: a TUM trajectory file (``timestamp tx ty tz qx qy qz qw`` per
+line, timestamps in seconds from the video's start, matched to the frames' times), a ``(T, 4, 4)`` tensor
+with one pose per source frame, or a folder of per-frame 4x4 text files named by frame number (ScanNet's
+``pose/0.txt``, ``pose/1.txt``, ...). A pose that is not finite or not rigid (ScanNet writes ``-inf``
+where its tracking failed) leaves its frame without a pose, with a warning; the poses come out relative to
+the first frame that has one, the world of :class:`~seetrek_torch.pipeline.results.VideoAnalysis`.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from pathlib import Path
+from typing import Union
+
+import torch
+from kornia.geometry.conversions import quaternion_to_rotation_matrix
+
+from ..errors import InputError
+
+__all__ = ["sampled_poses", "PosesInput"]
+
+PosesInput = Union[str, os.PathLike, torch.Tensor]
+_RIGID_TOLERANCE = 1e-3
+
+
+def sampled_poses(poses: PosesInput, frame_indices: torch.Tensor, fps: float, num_frames: int
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The given poses of the sampled frames, relative to the first of them that has one.
+
+    Args:
+        poses: a TUM file, a (T, 4, 4) tensor per source frame, or a folder of per-frame 4x4 text files.
+        frame_indices: (M,) long source frame numbers of the sampled frames.
+        fps, num_frames: of the source.
+
+    Returns:
+        rotations (M, 3, 3) float32 camera-to-world, centres (M, 3) float32 in metres, and known (M,) bool.
+        A frame without a pose keeps the last known one (the first known for those before it); never NaN.
+
+    Raises:
+        InputError: a missing or unreadable input, timestamps that miss the sampled frames, a tensor of the
+            wrong shape, or no usable pose at all.
+    """
+    matrices = _matrices(poses, frame_indices, fps, num_frames)
+    known = _rigid(matrices)
+    name = _name(poses)
+    if not bool(known.any()):
+        raise InputError(f"poses {name}: none of the {len(known)} sampled frames has a finite rigid pose")
+    if not bool(known.all()):
+        warnings.warn(f"poses {name}: {int((~known).sum())} of {len(known)} sampled frames have no finite rigid "
+                      "pose; they keep the last known one", stacklevel=3)
+    positions = known.nonzero().flatten()
+    nearest = torch.searchsorted(positions, torch.arange(len(known)), right=True).sub(1).clamp(min=0)
+    filled = matrices[positions[nearest]]
+    relative = torch.linalg.inv(filled[positions[0]]) @ filled
+    return relative[:, :3, :3].float(), relative[:, :3, 3].float(), known
+
+
+def _name(poses: PosesInput) -> str:
+    return "tensor" if isinstance(poses, torch.Tensor) else os.fspath(poses)
+
+
+def _matrices(poses: PosesInput, frame_indices: torch.Tensor, fps: float, num_frames: int) -> torch.Tensor:
+    """(M, 4, 4) float64 of the sampled frames, as given (not yet checked)."""
+    if isinstance(poses, torch.Tensor):
+        if poses.ndim != 3 or poses.shape[1:] != (4, 4) or not poses.is_floating_point():
+            raise InputError(f"poses tensor must be float (T, 4, 4), one per source frame, got "
+                             f"{poses.dtype} {tuple(poses.shape)}")
+        if poses.shape[0] <= int(frame_indices.max()):
+            raise InputError(f"poses tensor has {poses.shape[0]} poses; the video's sampled frames reach "
+                             f"frame {int(frame_indices.max())} of {num_frames}")
+        return poses[frame_indices].double()
+    if not isinstance(poses, (str, os.PathLike)):
+        raise InputError(f"poses must be a TUM file, a folder of 4x4 text files or a (T, 4, 4) tensor, "
+                         f"got {type(poses).__name__}")
+    path = Path(poses)
+    if path.is_dir():
+        return torch.stack([_pose_file(path, int(frame)) for frame in frame_indices.tolist()])
+    if not path.is_file():
+        raise InputError(f"poses {path}: no such file or folder")
+    return _tum(path, frame_indices.double() / fps, fps)
+
+
+def _pose_file(folder: Path, frame: int) -> torch.Tensor:
+    path = folder / f"{frame}.txt"
+    try:
+        values = [float(v) for v in path.read_text().split()]
+    except (OSError, ValueError) as error:
+        raise InputError(f"poses {folder}: frame {frame} has no readable 4x4 pose at {path.name} ({error})") from error
+    if len(values) != 16:
+        raise InputError(f"poses {path}: expected 16 numbers (a 4x4 matrix), got {len(values)}")
+    return torch.tensor(values, dtype=torch.float64).reshape(4, 4)
+
+
+def _tum(path: Path, times: torch.Tensor, fps: float) -> torch.Tensor:
+    """The TUM poses nearest to ``times`` (seconds), within half a frame interval (and 10 ms)."""
+    rows = []
+    try:
+        for number, line in enumerate(path.read_text().splitlines(), 1):
+            if line.strip() and not line.lstrip().startswith("#"):
+                values = [float(v) for v in line.split()]
+                if len(values) != 8:
+                    raise ValueError(f"line {number} has {len(values)} values, not 8")
+                rows.append(values)
+    except (OSError, UnicodeDecodeError, ValueError) as error:
+        raise InputError(f"poses {path}: not a TUM trajectory ({error})") from error
+    if not rows:
+        raise InputError(f"poses {path}: holds no pose")
+    table = torch.tensor(rows, dtype=torch.float64)
+    order = table[:, 0].argsort()
+    table = table[order]
+    stamps = table[:, 0].contiguous()
+    right = torch.searchsorted(stamps, times).clamp(max=len(stamps) - 1)
+    left = (right - 1).clamp(min=0)
+    nearest = torch.where((stamps[left] - times).abs() <= (stamps[right] - times).abs(), left, right)
+    gap = (stamps[nearest] - times).abs()
+    tolerance = max(0.5 / fps, 0.01)
+    if bool((gap > tolerance).any()):
+        worst = int(gap.argmax())
+        raise InputError(f"poses {path}: no pose within {tolerance:.3f} s of the sampled frame at "
+                         f"{float(times[worst]):.3f} s (nearest {float(stamps[nearest[worst]]):.3f} s); timestamps "
+                         f"must be seconds from the video's start, covering {float(times[0]):.2f}-{float(times[-1]):.2f} s")
+    picked = table[nearest]
+    xyzw = picked[:, 4:8]
+    matrices = torch.eye(4, dtype=torch.float64).repeat(len(picked), 1, 1)
+    norms = xyzw.norm(dim=1, keepdim=True)
+    wxyz = torch.cat([xyzw[:, 3:], xyzw[:, :3]], dim=1) / norms.clamp(min=1e-12)
+    matrices[:, :3, :3] = quaternion_to_rotation_matrix(wxyz)
+    matrices[:, :3, 3] = picked[:, 1:4]
+    bad = ~torch.isfinite(picked[:, 1:]).all(dim=1) | ((norms.squeeze(1) - 1).abs() > 0.01)
+    matrices[bad] = float("nan")  # a quaternion that is not a rotation: left to the rigidity check
+    return matrices
+
+
+def _rigid(matrices: torch.Tensor) -> torch.Tensor:
+    """(M,) bool: finite, a rotation block (orthonormal, det +1) and a last row of 0 0 0 1."""
+    finite = torch.isfinite(matrices).flatten(1).all(dim=1)
+    safe = torch.where(finite[:, None, None], matrices, torch.eye(4, dtype=matrices.dtype))
+    rotation = safe[:, :3, :3]
+    orthonormal = (rotation.transpose(1, 2) @ rotation - torch.eye(3, dtype=matrices.dtype)).abs().flatten(1).amax(1)
+    det = torch.linalg.det(rotation)
+    last = (safe[:, 3] - torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=matrices.dtype)).abs().amax(1)
+    return finite & (orthonormal < _RIGID_TOLERANCE) & ((det - 1).abs() < _RIGID_TOLERANCE) & (last < _RIGID_TOLERANCE)
+
+
