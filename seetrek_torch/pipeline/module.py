@@ -119,7 +119,9 @@ class SeeTrek(torch.nn.Module):
     def forward(self, video: Any, question: Optional[str] = None, bounds: Optional[tuple] = None,
                 poses: Optional[PosesInput] = None) -> SeeTrekResult:
         with self._opened(video) as source:
-            return self.encode(source, self.analyze(source, poses), question, bounds)
+            # analyze(source) alone without poses: an override of analyze(video) keeps working
+            analysis = self.analyze(source) if poses is None else self.analyze(source, poses=poses)
+            return self.encode(source, analysis, question, bounds)
 
 
 def analyze_video(video: Any, interval: int = 4, intrinsics: Any = None, **overrides: Any) -> VideoAnalysis:
