@@ -133,7 +133,8 @@ def _batch(argv: Sequence[str]) -> int:
     parser.add_argument("--format", choices=("jsonl", "parquet"), default="jsonl")
     parser.add_argument("--images", action="store_true", help="also write the K + 2 images of each video")
     parser.add_argument("--cache-dir", type=Path, default=None, help="share analyses with this AnalysisCache")
-    parser.add_argument("--retry-errors", action="store_true", help="process items that failed before again")
+    parser.add_argument("--retry-errors", action="store_true",
+                        help="process items that failed before again (items lost with their worker always are)")
     parser.add_argument("--ray-address", default=None, help="Ray cluster to connect to (default: $RAY_ADDRESS or local)")
     _add_settings(parser)
     args = parser.parse_args(argv)
@@ -147,10 +148,11 @@ def _batch(argv: Sequence[str]) -> int:
     except SeeTrekError as exc:
         print(f"seetrek batch: error: {exc}", file=sys.stderr)
         return 2
-    for key, error in summary.failed.items():
-        print(f"seetrek batch: failed: {key}: {error}", file=sys.stderr)
+    for kind, errors in (("failed", summary.failed), ("lost", summary.lost)):
+        for key, error in errors.items():
+            print(f"seetrek batch: {kind}: {key}: {error}", file=sys.stderr)
     print(summary)
-    return 1 if summary.failed else 0
+    return 1 if summary.failed or summary.lost else 0
 
 
 def _build_detector(argv: Sequence[str]) -> int:

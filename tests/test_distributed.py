@@ -58,9 +58,27 @@ def ray_session():
     ray.shutdown()
 
 
+def socket_addresses(processes) -> set[str]:
+    """The local and remote addresses of every inet socket of ``processes`` (psutil), IPv4-mapped ones unmapped."""
+    import psutil
+
+    found = set()
+    for process in processes:
+        try:
+            connections = process.net_connections(kind="inet")
+        except psutil.NoSuchProcess:
+            continue
+        for connection in connections:
+            for end in (connection.laddr, connection.raddr):
+                if end:
+                    ip = ipaddress.ip_address(end.ip)
+                    found.add(str(getattr(ip, "ipv4_mapped", None) or ip))
+    return found
+
+
 def ray_addresses(ray) -> dict[str, set[str]]:
     """Every address the running Ray reports for itself (the driver's and a worker's view), and the addresses of
-    every socket this process and its descendants (GCS, raylet, agents, workers) hold, IPv4-mapped ones unmapped."""
+    every socket this process and its descendants (GCS, raylet, agents, workers) hold."""
     import psutil
 
     @ray.remote
@@ -70,18 +88,9 @@ def ray_addresses(ray) -> dict[str, set[str]]:
     found = {"nodes": {node["NodeManagerAddress"] for node in ray.nodes()},
              "node_ip": {ray.util.get_node_ip_address(), ray._private.services.get_node_ip_address()},
              "gcs": {ray.get_runtime_context().gcs_address.rsplit(":", 1)[0]},
-             "worker": set(ray.get(worker_view.remote())), "sockets": set()}
+             "worker": set(ray.get(worker_view.remote()))}
     me = psutil.Process()
-    for process in (me, *me.children(recursive=True)):
-        try:
-            connections = process.net_connections(kind="inet")
-        except psutil.NoSuchProcess:
-            continue
-        for connection in connections:
-            for end in (connection.laddr, connection.raddr):
-                if end:
-                    ip = ipaddress.ip_address(end.ip)
-                    found["sockets"].add(str(getattr(ip, "ipv4_mapped", None) or ip))
+    found["sockets"] = socket_addresses([me, *me.children(recursive=True)])
     return found
 
 
@@ -98,10 +107,10 @@ def test_the_ray_engine_starts_ray_on_loopback_itself(built_detector, corrupt_vi
     script.write_text(f"""
 import json
 from seetrek_torch import distributed
-from seetrek_torch.distributed import ray_engine
+from seetrek_torch.distributed import ray_session
 
 seen = {{}}
-start = ray_engine.start_local_ray
+start = ray_session.start_local_ray
 
 def observed(**options):
     start(**options)
@@ -109,7 +118,7 @@ def observed(**options):
     seen["nodes"] = sorted(node["NodeManagerAddress"] for node in ray.nodes())
     seen["gcs"] = ray.get_runtime_context().gcs_address.rsplit(":", 1)[0]
 
-ray_engine.start_local_ray = observed  # where the engine looks it up
+ray_session.start_local_ray = observed  # where the engine looks it up
 if __name__ == "__main__":
     summary = distributed.preprocess([{str(corrupt_video)!r}], {str(tmp_path / "out")!r}, engine="ray", keyframes=4)
     print(json.dumps({{**seen, "failed": len(summary.failed)}}))
@@ -183,6 +192,36 @@ def test_torn_last_line_is_cut_off_on_resume(built_detector, manifest, local_run
     assert len(records) == 3 and len(read_records(tmp_path)) == 3
 
 
+def test_records_are_read_without_their_analyses(local_run, tmp_path):
+    records = read_records(local_run)
+    headers = read_records(local_run, analyses=False)
+    assert headers == {key: {k: v for k, v in r.items() if k != "analysis"} for key, r in records.items()}
+    # a record as earlier versions wrote it, the analysis before the fields that follow it, reads the same
+    earlier = {key: records["a.mp4"][key] for key in ("video", "status", "analysis", "images", "seconds")}
+    (tmp_path / "records.jsonl").write_text(json.dumps(earlier) + "\n")
+    assert read_records(tmp_path, analyses=False) == {"a.mp4": headers["a.mp4"]}
+
+
+def test_lost_items_are_retried_by_default(built_detector, manifest, local_run, corrupt_video, tmp_path):
+    """An item lost with its worker is not final, whether recorded as "lost" or, by earlier versions, as a
+    WorkerLost error: a plain rerun processes it again, and leaves the video's own errors alone."""
+    records = read_records(local_run)
+    lines = [{"video": "a.mp4", "status": "lost", "error": "WorkerLost: its worker process died (exit code -9) "
+              "(tried 3 times)", "seconds": 0.0},
+             {"video": "b.mp4", "id": "b", "status": "error", "error": "WorkerLost: its worker process died "
+              "(exit code -9)", "seconds": 0.0},
+             records[str(corrupt_video)]]
+    (tmp_path / "records.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
+    summary = preprocess(manifest, tmp_path, workers=2, images=True, keyframes=4)  # as local_run: 1 thread each
+    assert (summary.done_before, summary.processed, summary.ok) == (1, 2, 2)
+    assert without_timing(read_records(tmp_path)) == without_timing(records)
+
+
+def test_an_actor_larger_than_every_node_is_refused(ray_session, manifest, tmp_path):
+    with pytest.raises(ConfigError, match="threads=3: each Ray actor reserves that many CPUs on one node"):
+        preprocess(manifest, tmp_path, engine="ray", workers=1, threads=3, keyframes=4)
+
+
 def test_manifest_forms_and_errors(tmp_path):
     (tmp_path / "list.txt").write_text("# scans\nx.mp4\n\n/data/y.mp4\n")
     items = read_manifest(tmp_path / "list.txt")
@@ -221,6 +260,10 @@ def test_batch_command(built_detector, manifest, tmp_path, capsys):
     captured = capsys.readouterr()
     assert code == 1  # the corrupt file
     assert "2 ok, 1 failed" in captured.out and "failed: " in captured.err and "corrupt.mp4" in captured.err
+    assert "per worker: worker 1 3 (" in captured.out
+    progress = [line for line in captured.err.splitlines() if line.startswith("seetrek batch: ") and " done, " in line]
+    assert progress[0].startswith("seetrek batch: 1/3 done, ") and " videos/s, ETA " in progress[0]
+    assert progress[-1].startswith("seetrek batch: 3/3 done, 1 failed, 0 lost, ")
     assert main(["batch", str(manifest), "--out", str(tmp_path), "--keyframes", "4", "--format", "parquet"]) == 0
     assert "0 video(s) processed" in capsys.readouterr().out
     assert main(["batch", str(manifest), "--out", str(tmp_path), "--engine", "local", "--workers", "0"]) == 2

@@ -19,7 +19,6 @@ import torch
 import torch.nn.functional as F
 
 from seetrek_torch import SeeTrek, SeeTrekCollator, VideoAnalysis, VideoReadError
-from seetrek_torch.pipeline.cache import AnalysisCache
 from seetrek_torch.distributed import preprocess, read_records
 from seetrek_torch.geometry.intrinsics import default_intrinsics
 from seetrek_torch.testing import pan_path, render_room, smooth_path, static_path, write_video
@@ -281,7 +280,7 @@ from pathlib import Path
 if __name__ == "__main__":
     from seetrek_torch.distributed import preprocess
     summary = preprocess(json.loads(sys.argv[1]), sys.argv[2], workers=1, cache_dir=sys.argv[3])
-    print(json.dumps({{"ok": summary.ok, "failed": summary.failed}}))
+    print(json.dumps({{"ok": summary.ok, "failed": summary.failed, "lost": summary.lost, "retried": summary.retried}}))
 """
 
 KILL_IN_CACHE_WRITE = """
@@ -299,6 +298,19 @@ class KillingOs:
         os.replace(source, target)
 
 atomic_writes.os = KillingOs()
+"""
+
+KILL_ON_CLIP0 = """
+from seetrek_torch.distributed.worker import VideoWorker
+process = VideoWorker._process
+
+def killing(self, item):
+    # a video that kills its worker every time (a crash in native code, the OOM killer)
+    if item["path"].endswith("clip0.mp4"):
+        os.kill(os.getpid(), signal.SIGKILL)
+    return process(self, item)
+
+VideoWorker._process = killing
 """
 
 STALL = """
@@ -344,16 +356,26 @@ def clips(room_frames, tmp_path_factory) -> list[Path]:
 
 
 def test_worker_killed_in_a_cache_write(built_detector, clips, tmp_path):
+    """The worker dies once, mid-write: its video is tried again by a fresh worker in the same run."""
     mark = tmp_path / "killed"
     result = run_driver(tmp_path, KILL_IN_CACHE_WRITE, clips, {"KILL_MARK": str(mark)})
-    assert result["ok"] == 2 and list(result["failed"]) == [str(clips[0])]
-    assert "WorkerLost" in result["failed"][str(clips[0])] and "-9" in result["failed"][str(clips[0])]
-    assert assert_cache_entries_whole(tmp_path / "cache") == 2  # the killed write left no entry, only a temp file
-    cache = AnalysisCache(tmp_path / "cache")
-    assert cache.load(clips[0], SeeTrek().config) is None
-    summary = preprocess(clips, tmp_path / "out", cache_dir=tmp_path / "cache", retry_errors=True)
+    assert mark.exists() and (result["ok"], result["failed"], result["lost"], result["retried"]) == (3, {}, {}, 1)
+    assert assert_cache_entries_whole(tmp_path / "cache") == 3  # the killed write left no entry, only a temp file
+    lines = (tmp_path / "out" / "records.jsonl").read_text().splitlines()
+    assert sorted(json.loads(line)["video"] for line in lines) == sorted(map(str, clips))  # one record each
+    assert all(r["status"] == "ok" for r in read_records(tmp_path / "out").values())
+
+
+def test_a_video_that_kills_its_worker_every_time_is_lost_not_failed(built_detector, clips, tmp_path):
+    """Three tries, then a "lost" record: the infrastructure's, not the video's, so a plain rerun tries it again."""
+    result = run_driver(tmp_path, KILL_ON_CLIP0, clips, {})
+    assert (result["ok"], result["failed"], result["retried"]) == (2, {}, 2)
+    assert list(result["lost"]) == [str(clips[0])] and "-9" in result["lost"][str(clips[0])]
+    assert "tried 3 times" in result["lost"][str(clips[0])]
+    record = read_records(tmp_path / "out")[str(clips[0])]
+    assert record["status"] == "lost" and record["error"].startswith("WorkerLost: ")
+    summary = preprocess(clips, tmp_path / "out", cache_dir=tmp_path / "cache")  # no retry_errors
     assert (summary.done_before, summary.processed, summary.ok) == (2, 1, 1)
-    assert assert_cache_entries_whole(tmp_path / "cache") == 3
     assert all(r["status"] == "ok" for r in read_records(tmp_path / "out").values())
 
 

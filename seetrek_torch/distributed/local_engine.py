@@ -7,7 +7,8 @@ from multiprocessing.connection import wait
 from typing import Iterator, Optional
 
 from ..errors import SeeTrekError
-from .worker import lost_record, serve
+from .work_queue import WorkQueue
+from .worker import serve
 
 __all__ = ["run_local"]
 
@@ -15,11 +16,12 @@ __all__ = ["run_local"]
 class _LocalWorker:
     """One worker process of the local engine and the item it holds."""
 
-    def __init__(self, context, worker_args: dict) -> None:
+    def __init__(self, context, worker_args: dict, name: str) -> None:
         self.connection, child = context.Pipe()
         self.process = context.Process(target=serve, args=(child, worker_args), daemon=True)
         self.process.start()
         child.close()
+        self.name = name
         self.item: Optional[dict] = None
         self.ready = False
 
@@ -52,8 +54,9 @@ class _LocalWorker:
         self.connection.close()
 
 
-def run_local(todo: list[dict], worker_args: dict, workers: int) -> Iterator[dict]:
-    """Records of ``todo`` from a pool of worker processes; a worker that dies costs only its item."""
+def run_local(queue: WorkQueue, worker_args: dict, workers: int) -> Iterator[tuple[dict, str]]:
+    """(record, worker) for the items of ``queue`` from a pool of worker processes; the item of a worker that
+    dies goes back to the queue, and a fresh worker takes the dead one's place (and name)."""
     # Fork would copy the driver's torch and onnxruntime thread pools; a fork server imports the library once
     # and forks clean workers in milliseconds, where spawn has every worker import torch again.
     if "forkserver" in multiprocessing.get_all_start_methods():
@@ -61,23 +64,26 @@ def run_local(todo: list[dict], worker_args: dict, workers: int) -> Iterator[dic
         context.set_forkserver_preload([__name__])
     else:
         context = multiprocessing.get_context("spawn")
-    pending = list(reversed(todo))
     pool: list[_LocalWorker] = []
+    free = [f"worker {n}" for n in range(workers, 0, -1)]  # names of the places a new worker can take
     try:
-        while pending or any(w.item is not None for w in pool):
+        while queue.remaining or any(w.item is not None for w in pool):
             busy = sum(w.item is not None for w in pool)
-            while len(pool) < min(workers, busy + len(pending)):
-                pool.append(_LocalWorker(context, worker_args))
+            while len(pool) < min(workers, busy + queue.remaining):
+                pool.append(_LocalWorker(context, worker_args, free.pop()))
             for w in pool:
-                # a worker that has just died keeps nothing: it is found below and the item stays pending
-                if w.ready and w.item is None and pending and w.assign(pending[-1]):
-                    pending.pop()
+                if w.ready and w.item is None and queue.remaining:
+                    item = queue.take()
+                    # a worker that has just died keeps nothing: it is found below and its item goes back
+                    if item is not None and not w.assign(item):
+                        queue.give_back(item)
             wait([w.connection for w in pool] + [w.process.sentinel for w in pool])
             for w in list(pool):
                 message = w.receive()
                 if message is None:
                     if not w.process.is_alive():
                         pool.remove(w)
+                        free.append(w.name)
                         w.stop()
                         if not w.ready:
                             raise SeeTrekError(
@@ -85,14 +91,16 @@ def run_local(todo: list[dict], worker_args: dict, workers: int) -> Iterator[dic
                                 "error is printed above (workers import the main module afresh, so a script "
                                 "that calls preprocess outside 'if __name__ == \"__main__\":' fails this way)")
                         if w.item is not None:
-                            yield lost_record(w.item, f"its worker process died (exit code {w.process.exitcode})")
+                            record = queue.lost(w.item, f"its worker process died (exit code {w.process.exitcode})")
+                            if record is not None:
+                                yield record, w.name
                 elif "setup_error" in message:
                     raise SeeTrekError(f"a worker could not start: {message['setup_error']}")
                 elif "ready" in message:
                     w.ready = True
                 else:
                     w.item = None
-                    yield message
+                    yield message, w.name
     finally:
         for w in pool:
             w.stop()

@@ -1,105 +1,114 @@
-"""The Ray engine: Ray Data actors, each one worker; a local Ray bound to loopback for tests and benchmarks."""
+"""The Ray engine: a pool of Ray actors, each one worker fed one item at a time; a lost actor is replaced.
+
+An actor lost with its item (its node gone, its process killed, Ray's OOM killer) gives the item back to the
+queue, for another actor in the same run; an actor that cannot start (its constructor raised) stops the run.
+"""
 
 from __future__ import annotations
 
-import json
-import os
-import sys
-import warnings
+import time
+from dataclasses import dataclass
 from typing import Any, Iterator, Optional
 
-from ..errors import ConfigError, MissingDependencyError
-from .worker import VideoWorker
+from ..errors import ConfigError, SeeTrekError
+from .ray_session import open_session
+from .work_queue import WorkQueue
+from .worker import VideoWorker, error_record
 
-__all__ = ["run_ray", "start_local_ray"]
+__all__ = ["run_ray", "START_TIMEOUT"]
 
-_RAY_LOOPBACK = "127.0.0.1"
-
-
-# "0": Ray takes loopback as this node's address; on (Linux's default) it takes the machine's network address and
-# rewrites a loopback node address it is given into that one. Ray reads it once, when ray is first imported.
-_RAY_CLUSTER_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+START_TIMEOUT = 600.0  # seconds the run waits with work to do and no actor running (e.g. every node gone)
 
 
 class _RayWorker:
-    """A Ray Data actor: one :class:`VideoWorker`, items and records as JSON text columns."""
+    """A Ray actor: one :class:`VideoWorker`."""
 
     def __init__(self, worker_args: dict) -> None:
         self.worker = VideoWorker(**worker_args)
 
-    def __call__(self, batch: dict) -> dict:
-        import numpy as np
-
-        records = [json.dumps(self.worker(json.loads(text)), allow_nan=False) for text in batch["item"]]
-        return {"record": np.array(records, dtype=object)}
-
-
-def _import_ray():
-    try:
+    def node(self) -> str:
+        """The id of the node this actor runs on (and a sign that it has started)."""
         import ray
-        import ray.data
-    except ImportError as error:
-        raise MissingDependencyError(f"engine='ray' needs Ray Data: pip install 'seetrek_torch[ray]' ({error})") \
-            from error
-    return ray
+
+        return ray.get_runtime_context().get_node_id()
+
+    def process(self, item: dict) -> dict:
+        return self.worker(item)
 
 
-def start_local_ray(**options: Any) -> None:
-    """Start a Ray instance of this process's own on this machine, with every address on loopback (127.0.0.1).
-
-    What ``preprocess(engine="ray")`` starts when no cluster is named (no ``ray_address``, no ``$RAY_ADDRESS``);
-    the tests and benchmarks start theirs with it too. Ray would otherwise listen on the machine's network
-    address, even when given ``_node_ip_address="127.0.0.1"`` (it rewrites loopback to that address), unless
-    ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, which Ray reads once, when ``ray`` is first imported. So this sets
-    the variable in ``os.environ`` when Ray is not imported yet: Ray's own processes inherit it, and so does the
-    rest of this process, which therefore should not join a multi-node cluster as a driver afterwards. If Ray was
-    imported before without it, Ray starts on the machine's address and a warning says so.
-
-    Args:
-        options: for ``ray.init``, e.g. ``num_cpus=2``.
-    """
-    fixed = sorted({"address", "_node_ip_address"} & set(options))
-    if fixed:
-        raise ConfigError(f"start_local_ray: {fixed} cannot be given: it starts a local Ray on {_RAY_LOOPBACK}; "
-                          "to join a cluster, pass preprocess(ray_address=...) or call ray.init yourself")
-    if "ray" not in sys.modules:
-        os.environ[_RAY_CLUSTER_ENV] = "0"
-    ray = _import_ray()
-    ray.init(**{"include_dashboard": False, "logging_level": "WARNING", **options},
-             address="local", _node_ip_address=_RAY_LOOPBACK)
-    node = ray.util.get_node_ip_address()
-    if node != _RAY_LOOPBACK:
-        warnings.warn(f"Ray was imported before {_RAY_CLUSTER_ENV}=0 was set: the local Ray listens on {node}, not "
-                      f"{_RAY_LOOPBACK}; set the variable before importing ray", stacklevel=2)
+@dataclass
+class _Actor:
+    handle: Any
+    call: Any  # the reference of its one call in flight: node() while it starts, then process(item)
+    node: Optional[str] = None
+    item: Optional[dict] = None
 
 
-def run_ray(todo: list[dict], worker_args: dict, workers: int, address: Optional[str]) -> Iterator[dict]:
-    """Records of ``todo`` from Ray Data ``map_batches`` over an actor pool of ``workers`` actors."""
-    # before Ray is imported no session can exist, and a local start has to import Ray itself (start_local_ray)
-    started = "ray" not in sys.modules or not _import_ray().is_initialized()
-    if started and address is None and not os.environ.get("RAY_ADDRESS"):
-        start_local_ray()
-    elif started:
-        _import_ray().init(address=address, include_dashboard=False, logging_level="WARNING")
-    ray = _import_ray()
-    context = ray.data.DataContext.get_current()
-    saved = context.max_errored_blocks, context.enable_progress_bars
-    # an item whose actor died three times is given up (and recorded as lost), not the whole run
-    context.max_errored_blocks, context.enable_progress_bars = -1, False
-    try:
+def _largest_node(ray) -> int:
+    return max((int(node["Resources"].get("CPU", 0)) for node in ray.nodes() if node["Alive"]), default=0)
+
+
+def run_ray(queue: WorkQueue, worker_args: dict, workers: int, address: Optional[str]) -> Iterator[tuple[dict, str]]:
+    """(record, node) for the items of ``queue`` from a pool of ``workers`` Ray actors of ``threads`` CPUs each."""
+    with open_session(address) as ray:
         if worker_args["threads"] is None:
             worker_args = {**worker_args, "threads": max(1, int(ray.cluster_resources().get("CPU", 1)) // workers)}
-        dataset = ray.data.from_items([{"item": json.dumps(item)} for item in todo], override_num_blocks=len(todo))
-        # one video in flight per actor: videos take seconds, and a queue behind a long one would idle the others
-        pool = ray.data.ActorPoolStrategy(size=workers, max_tasks_in_flight_per_actor=1)
-        with warnings.catch_warnings():
-            # max_task_retries has no named replacement yet, and Ray Data's default retries a poison video forever
-            warnings.filterwarnings("ignore", message=".*ray_remote_args.*deprecated")
-            dataset = dataset.map_batches(_RayWorker, fn_constructor_kwargs={"worker_args": worker_args}, batch_size=1,
-                                          compute=pool, num_cpus=worker_args["threads"], max_task_retries=2)
-        for row in dataset.iter_rows():
-            yield json.loads(row["record"])
-    finally:
-        context.max_errored_blocks, context.enable_progress_bars = saved
-        if started:
-            ray.shutdown()
+        threads, largest = worker_args["threads"], _largest_node(ray)
+        if threads > largest:
+            raise ConfigError(f"threads={threads}: each Ray actor reserves that many CPUs on one node, and the "
+                              f"largest node of the cluster has {largest}")
+        actor_class = ray.remote(num_cpus=threads, max_restarts=0, max_task_retries=0)(_RayWorker)
+        pool: list[_Actor] = []
+        running_since = time.monotonic()  # the last moment an actor was known to run
+        try:
+            while queue.remaining or any(a.item is not None for a in pool):
+                busy = sum(a.item is not None for a in pool)
+                while len(pool) < min(workers, busy + queue.remaining):
+                    handle = actor_class.remote(worker_args)
+                    pool.append(_Actor(handle, handle.node.remote()))
+                for actor in pool:
+                    if actor.node is not None and actor.item is None and queue.remaining:
+                        actor.item = queue.take()
+                        if actor.item is not None:
+                            actor.call = actor.handle.process.remote(actor.item)
+                calls = [a.call for a in pool if a.item is not None or a.node is None]
+                done = ray.wait(calls, num_returns=1, timeout=10.0)[0] if calls else []
+                if any(a.node is not None for a in pool):
+                    running_since = time.monotonic()
+                elif time.monotonic() - running_since > START_TIMEOUT:
+                    raise SeeTrekError(f"no Ray actor has run for {START_TIMEOUT:.0f} s ({len(pool)} waiting to "
+                                       f"start, {threads} CPUs each): what is done is recorded, a rerun goes on")
+                for actor in [a for a in pool if a.call in done]:
+                    yield from _finish(ray, actor, pool, queue)
+        finally:
+            for actor in pool:
+                ray.kill(actor.handle)
+
+
+def _finish(ray, actor: _Actor, pool: list[_Actor], queue: WorkQueue) -> Iterator[tuple[dict, str]]:
+    """Take the result of ``actor``'s call: it has started, or its record, or it was lost (and leaves the pool)."""
+    try:
+        result = ray.get(actor.call)
+    except ray.exceptions.RayTaskError as error:  # process() itself raised: a bug, that item's error record
+        if actor.item is None:
+            raise SeeTrekError(f"a Ray actor could not start: {error}") from error
+        cause = getattr(error, "cause", None) or error
+        item, actor.item = actor.item, None
+        yield error_record(item, f"{type(cause).__name__}: {cause}"), actor.node
+        return
+    except ray.exceptions.RayError as error:
+        if getattr(error, "actor_init_failed", False):
+            raise SeeTrekError(f"a Ray actor could not start: {error}") from error
+        pool.remove(actor)
+        ray.kill(actor.handle)
+        if actor.item is not None:
+            why = str(error).splitlines()[-1].strip() or type(error).__name__
+            record = queue.lost(actor.item, f"its Ray actor was lost ({type(error).__name__}: {why})")
+            if record is not None:
+                yield record, actor.node
+        return
+    if actor.node is None:
+        actor.node = f"node {result[:8]}"
+    else:
+        actor.item = None
+        yield result, actor.node

@@ -1,8 +1,13 @@
 """Batch output: one record per video, as whole fsynced JSONL lines or whole Parquet part files, read back to resume.
 
-A record is ``{"video", "id"?, "status": "ok" | "error", "error"?, "analysis"?: VideoAnalysis.to_dict(),
-"images"?: PNG paths relative to the output folder, "warnings"?: [str], "seconds"}``; in Parquet,
-``analysis`` is its JSON text. The latest record of an item (its ``id``, else its ``video``) wins.
+A record is ``{"video", "id"?, "status": "ok" | "error" | "lost", "error"?, "images"?: PNG paths relative to the
+output folder, "warnings"?: [str], "seconds", "analysis"?: VideoAnalysis.to_dict()}``; in Parquet, ``analysis``
+is its JSON text. The latest record of an item (its ``id``, else its ``video``) wins. ``"error"`` is the video's
+own failure; ``"lost"`` is the infrastructure's (its worker process, actor or node died every time it was
+tried), never final: a rerun tries the item again.
+
+Resuming reads the records without their analyses: a JSONL record is written with ``analysis`` last, after
+fields that hold no objects, so the text before it is a record of its own; Parquet reads the columns it needs.
 """
 
 from __future__ import annotations
@@ -12,15 +17,17 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import Union
+from typing import Iterator, Union
 
 from ..errors import ConfigError, MissingDependencyError
 from ..runtime.files import write_atomically
 
-__all__ = ["open_store", "read_records", "record_key", "FORMATS"]
+__all__ = ["open_store", "read_records", "record_key", "outcome", "FORMATS"]
 
 FORMATS = ("jsonl", "parquet")
 _PARQUET_FLUSH = 32  # records per Parquet part file: a killed run redoes at most this many
+_ANALYSIS = b', "analysis": '
+_HEADER_COLUMNS = ["video", "id", "status", "error", "images", "warnings", "seconds"]  # all but analysis
 
 
 def record_key(record: dict) -> str:
@@ -28,19 +35,54 @@ def record_key(record: dict) -> str:
     return record.get("id") or record["video"]
 
 
-def _read_jsonl(path: Path) -> tuple[list[dict], int]:
-    """The complete records of a JSONL file and the byte length they span (a torn last line is left out)."""
-    data = path.read_bytes() if path.exists() else b""
-    records, end = [], 0
-    for line in data.splitlines(keepends=True):
+def outcome(record: dict) -> str:
+    """``"ok"``, ``"error"`` (the video's own) or ``"lost"`` (its worker's); a ``WorkerLost`` error of a run made
+    before losses had a status of their own counts as lost."""
+    if record["status"] == "error" and record.get("error", "").startswith("WorkerLost:"):
+        return "lost"
+    return record["status"]
+
+
+def _line(record: dict) -> bytes:
+    """A record as one JSONL line, ``analysis`` last."""
+    fields = {key: value for key, value in record.items() if key != "analysis"}
+    if "analysis" in record:
+        fields["analysis"] = record["analysis"]
+    return json.dumps(fields, allow_nan=False).encode() + b"\n"
+
+
+def _header(line: bytes) -> dict:
+    """A record's fields but ``analysis``, without parsing the analysis when it comes last (the line then ends
+    with the analysis object's ``}`` and the record's). A ``"`` in a JSON string is escaped, so
+    ``, "analysis": `` outside one starts the field. A record written in another order (by an earlier
+    version: ``seconds`` last) is parsed whole. Raises ValueError for a bad line."""
+    cut = line.find(_ANALYSIS)
+    if cut >= 0 and line.endswith(b"}}\n"):
         try:
-            if not line.endswith(b"\n"):
-                raise ValueError("no line end")
-            records.append(json.loads(line))
+            return json.loads(line[:cut] + b"}")
         except ValueError:
-            break  # lines are appended whole and fsynced, so only the last one can be torn
-        end += len(line)
-    return records, end
+            pass
+    record = json.loads(line)
+    record.pop("analysis", None)
+    return record
+
+
+def _scan_jsonl(path: Path, analyses: bool) -> Iterator[tuple[dict, int]]:
+    """The complete records of a JSONL file, a line at a time, each with the byte offset where it ends; a torn
+    last line is left out (lines are appended whole and fsynced, so only the last one can be torn)."""
+    if not path.exists():
+        return
+    end = 0
+    with open(path, "rb") as lines:
+        for line in lines:
+            if not line.endswith(b"\n"):
+                return
+            try:
+                record = json.loads(line) if analyses else _header(line)
+            except ValueError:
+                return
+            end += len(line)
+            yield record, end
 
 
 class _JsonlStore:
@@ -51,16 +93,18 @@ class _JsonlStore:
         self.path = out_dir / "records.jsonl"
         self._file = None
 
-    def resume(self) -> list[dict]:
-        """The records so far; opens the file for appending."""
-        records, end = _read_jsonl(self.path)
+    def resume(self) -> dict[str, str]:
+        """Each recorded item's :func:`outcome`, read without the analyses; opens the file for appending."""
+        outcomes, end = {}, 0
+        for record, end in _scan_jsonl(self.path, analyses=False):
+            outcomes[record_key(record)] = outcome(record)
         if self.path.exists() and end < self.path.stat().st_size:
             os.truncate(self.path, end)
         self._file = open(self.path, "ab")
-        return records
+        return outcomes
 
     def append(self, record: dict) -> None:
-        self._file.write(json.dumps(record, allow_nan=False).encode() + b"\n")
+        self._file.write(_line(record))
         self._file.flush()
         os.fsync(self._file.fileno())
 
@@ -85,17 +129,16 @@ def _parquet_schema(pa):
                       ("warnings", pa.list_(pa.string())), ("seconds", pa.float64())])
 
 
-def _read_parquet(folder: Path) -> list[dict]:
-    """Records of every part file, oldest first; ``analysis`` is stored as its JSON text."""
+def _scan_parquet(folder: Path, analyses: bool) -> Iterator[dict]:
+    """Records of every part file, oldest first; ``analysis`` is stored as its JSON text (not read without
+    ``analyses``)."""
     _, pq = _parquet()
-    records = []
     for part in sorted(folder.glob("part-*.parquet")):
-        for row in pq.read_table(part).to_pylist():
+        for row in pq.read_table(part, columns=None if analyses else _HEADER_COLUMNS).to_pylist():
             record = {key: value for key, value in row.items() if value is not None}
             if "analysis" in record:
                 record["analysis"] = json.loads(record["analysis"])
-            records.append(record)
-    return records
+            yield record
 
 
 class _ParquetStore:
@@ -110,9 +153,9 @@ class _ParquetStore:
         self.buffer: list[dict] = []
         self.parts = 0
 
-    def resume(self) -> list[dict]:
-        """The records so far."""
-        return _read_parquet(self.folder)
+    def resume(self) -> dict[str, str]:
+        """Each recorded item's :func:`outcome`, read without the analyses."""
+        return {record_key(record): outcome(record) for record in _scan_parquet(self.folder, analyses=False)}
 
     def append(self, record: dict) -> None:
         row = dict(record)
@@ -136,16 +179,22 @@ class _ParquetStore:
 
 
 def open_store(out_dir: Path, format: str):
-    """The record store of ``out_dir`` in ``format``: ``resume()`` -> records so far, ``append(record)``, ``close()``."""
+    """The record store of ``out_dir`` in ``format``: ``resume()`` -> {key: outcome}, ``append(record)``,
+    ``close()``."""
     if format not in FORMATS:
         raise ConfigError(f"format must be one of {FORMATS}, got {format!r}")
     return (_JsonlStore if format == "jsonl" else _ParquetStore)(out_dir)
 
 
-def read_records(out_dir: Union[str, os.PathLike]) -> dict[str, dict]:
-    """The latest record of each item under ``out_dir`` (JSONL and Parquet), keyed by :func:`record_key`."""
+def read_records(out_dir: Union[str, os.PathLike], analyses: bool = True) -> dict[str, dict]:
+    """The latest record of each item under ``out_dir`` (JSONL and Parquet), keyed by :func:`record_key`.
+
+    Args:
+        analyses: False leaves ``analysis`` out of every record, and out of what is parsed: statuses and errors
+            of a dataset's records in seconds.
+    """
     out_dir = Path(out_dir)
-    records = _read_jsonl(out_dir / "records.jsonl")[0]
+    records = {record_key(record): record for record, _ in _scan_jsonl(out_dir / "records.jsonl", analyses)}
     if (out_dir / "records").is_dir():
-        records += _read_parquet(out_dir / "records")
-    return {record_key(record): record for record in records}
+        records.update((record_key(record), record) for record in _scan_parquet(out_dir / "records", analyses))
+    return records

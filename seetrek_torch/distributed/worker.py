@@ -23,7 +23,7 @@ from ..runtime.files import write_atomically
 from ..semantics.selection import valid_mask
 from ..video import DECODE_TIMEOUT_ENV, stalled_decoders
 
-__all__ = ["VideoWorker", "serve", "lost_record"]
+__all__ = ["VideoWorker", "serve", "lost_record", "error_record"]
 
 
 def _safe_name(key: str) -> str:
@@ -119,6 +119,12 @@ def serve(connection, worker_args: dict) -> None:
         pass  # the driver has gone
 
 
+def error_record(item: dict, error: str, status: str = "error") -> dict:
+    """The record of an item that failed without an analysis: ``error`` is ``"Type: message"``."""
+    return {**{key: item[key] for key in ("video", "id") if key in item}, "status": status, "error": error,
+            "seconds": 0.0}
+
+
 def lost_record(item: dict, why: str) -> dict:
-    record = {key: item[key] for key in ("video", "id") if key in item}
-    return {**record, "status": "error", "error": f"WorkerLost: {why}", "seconds": 0.0}
+    """The record of an item the infrastructure lost (status ``"lost"``: a rerun tries it again)."""
+    return error_record(item, f"WorkerLost: {why}", status="lost")
