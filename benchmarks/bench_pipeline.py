@@ -42,7 +42,6 @@ choices, :mod:`seetrek_torch.runtime.cpu`), ``ATEN_CPU_CAPABILITY=avx2`` (torch'
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import platform
@@ -55,6 +54,8 @@ import time
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable
+
+from run_record import parse_size, source_state
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_JSON = HERE / "results" / "pipeline.json"
@@ -556,17 +557,6 @@ def targets(results: dict[str, Any], ratio: dict[str, Any], agreement: dict[str,
     return lines
 
 
-def source_state() -> dict[str, str]:
-    """The commit and a hash of the library's sources: jobs import whatever is on disk when they start, and the
-    library may be edited while a long run goes on."""
-    root = HERE.parent
-    digest = hashlib.sha256()
-    for path in sorted((root / "seetrek_torch").rglob("*.py")):
-        digest.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
-    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True)
-    return {"commit": head.stdout.strip() or "unknown", "sources_sha256": digest.hexdigest()[:16]}
-
-
 def _machine(kernels: str) -> dict[str, Any]:
     """The CPU and the kernel choices of our library under ``--kernels`` (as the jobs saw them)."""
     from seetrek_torch.runtime.cpu import cpu_info
@@ -585,17 +575,6 @@ def _versions() -> dict[str, str]:
 
     found["detector"] = default_detector_path().name  # its name carries the graph revision
     return found
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """``"WxH"`` -> ``(H, W)``."""
-    try:
-        width, height = (int(part) for part in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size must be WxH, e.g. 640x480, got {text!r}") from None
-    if width < 64 or height < 64 or width % 2 or height % 2:
-        raise argparse.ArgumentTypeError(f"size must be even and at least 64x64, got {text!r}")
-    return height, width
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:

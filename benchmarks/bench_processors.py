@@ -39,14 +39,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import gc
-import hashlib
 import json
 import logging
 import os
 import platform
-import re
 import statistics
-import subprocess
 import sys
 import time
 import warnings
@@ -65,6 +62,7 @@ from seetrek_torch import SeeTrek  # noqa: E402
 from seetrek_torch.encoding.presets import config_from_preset  # noqa: E402
 from seetrek_torch.hf import SeeTrekProcessor  # noqa: E402
 from seetrek_torch.runtime.cpu import machine_record  # noqa: E402
+from run_record import cpu_kind, source_state  # noqa: E402
 
 DEFAULT_VIDEO = ROOT / "examples" / "data" / "room.mp4"
 QUESTION = "How many chairs are in the room?"
@@ -282,20 +280,6 @@ def _median(values: list[float]) -> float:
 # Machine and report
 
 
-def cpu_kind(model: str) -> str:
-    """A file-name slug of the CPU's family: the words of its model name before the first one with a digit.
-
-    ``AMD EPYC`` and ``AMD EPYC 7763 64-Core Processor`` -> ``amd-epyc``; ``Intel(R) Xeon(R) Platinum 8480+`` ->
-    ``intel-xeon-platinum``.
-    """
-    words = []
-    for word in re.sub(r"\((r|tm)\)", " ", model.lower()).split():
-        if any(c.isdigit() for c in word) or word in ("cpu", "processor", "@"):
-            break
-        words.append(re.sub(r"[^a-z]+", "", word))
-    return "-".join(w for w in words if w)[:40] or "cpu"
-
-
 def wait_for_load(max_wait_s: float = LOAD_WAIT_S) -> tuple[tuple[float, ...], float]:
     """Wait (up to ``max_wait_s``) for a 1-minute load average of at most LOAD_LIMIT; the load then and the seconds
     waited."""
@@ -306,20 +290,6 @@ def wait_for_load(max_wait_s: float = LOAD_WAIT_S) -> tuple[tuple[float, ...], f
         time.sleep(LOAD_POLL_S)
         load = os.getloadavg()
     return load, round(time.perf_counter() - began, 1)
-
-
-def source_state() -> dict[str, Any]:
-    """The commit, whether the measured code differs from it, and a hash of what was measured."""
-    digest = hashlib.sha256()
-    paths = [*sorted((ROOT / "seetrek_torch").rglob("*.py")), ROOT / "tests" / "tiny_hf.py",
-             *sorted((ROOT / "transforms").glob("*.json"))]
-    for path in paths:
-        digest.update(path.relative_to(ROOT).as_posix().encode() + b"\0" + path.read_bytes())
-    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
-    dirty = subprocess.run(["git", "status", "--porcelain", "--", "seetrek_torch", "tests/tiny_hf.py", "transforms"],
-                           cwd=ROOT, capture_output=True, text=True)
-    return {"commit": head.stdout.strip() or "unknown", "uncommitted_changes": bool(dirty.stdout.strip()),
-            "sources_sha256": digest.hexdigest()[:16]}
 
 
 def versions() -> dict[str, str]:
@@ -413,7 +383,7 @@ def main(argv: list[str] | None = None) -> int:
     kind = cpu_kind(machine["cpu"]["model"])
     args.json = args.json or HERE / "results" / f"processors-{kind}.json"
     load_start, waited = wait_for_load(args.max_wait)
-    source_start = source_state()
+    source_start = source_state(["tests/tiny_hf.py", "transforms"])
     print(f"load average {load_start[0]:.2f} at the start (waited {waited:.0f} s); encoding {args.video.name}",
           file=sys.stderr)
     results, encoding = encode_all(args.video, args.families)
@@ -451,7 +421,7 @@ def main(argv: list[str] | None = None) -> int:
                      "settings": entry["default_settings"] if entry["fallback"] is None else entry["tiny_settings"],
                      "messages": job["messages"]})
     load_end = os.getloadavg()
-    source_end = source_state()
+    source_end = source_state(["tests/tiny_hf.py", "transforms"])
     total_s = time.perf_counter() - started
     cpu, analysis = machine["cpu"], results[args.families[0]].analysis
     config = config_from_preset(args.families[0])

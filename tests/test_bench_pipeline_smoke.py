@@ -1,4 +1,4 @@
-"""CI's smoke run of the pipeline benchmark: a 3-second 320x240 walk, one run of every method."""
+"""CI's smoke runs of the pipeline and objects benchmarks: short renders, one run of every method."""
 
 import json
 import subprocess
@@ -99,3 +99,11 @@ def test_keyframe_agreement_matches_one_to_one():
     assert found["matched"] == 2 and found["reference_distinct"] == 2
     assert [(pair["ours"], pair["reference"]) for pair in found["pairs"]] == [(0, 4), (50, 52)]
     assert found["mean_jaccard"] == 0.5
+
+
+def test_objects_benchmark_smoke_run(tmp_path, built_detector):
+    """bench_objects.py --smoke: one short scene, scored against its truth in every mode, with the wall times."""
+    printed, data = _smoke_run("bench_objects", tmp_path, timeout=600)
+    assert "issue 21 targets" in printed and "localisation" in printed
+    assert json.dumps(data)  # the results are plain JSON
+    assert len(list((tmp_path / "cache").glob("objects-*/video.mp4"))) == 1

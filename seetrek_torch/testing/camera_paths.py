@@ -13,7 +13,7 @@ from ..errors import InputError
 from .arguments import describe
 from .room import ROOM_MAX
 
-__all__ = ["look_at", "smooth_path", "pan_path", "static_path"]
+__all__ = ["look_at", "smooth_path", "orbit_path", "pan_path", "static_path"]
 
 def look_at(centers: Tensor, targets: Tensor, roll: Tensor | None = None) -> Tensor:
     """Camera-to-world rotations of cameras at ``centers`` looking at ``targets`` with the world y axis down.
@@ -55,6 +55,7 @@ def smooth_path(
     radii: tuple[float, float] = (1.8, 1.3),
     sway_degrees: float = 30.0,
     bob: float = 0.02,
+    gaze_degrees: float = 0.0,
 ) -> tuple[Tensor, Tensor]:
     """A hand-held walk around the room: an ellipse at eye height, heading along the walk with a
     side-to-side sway of the gaze, a slight downward tilt, small roll and a step-like height bob.
@@ -65,6 +66,8 @@ def smooth_path(
         radii: ``(x, z)`` half-axes of the ellipse in metres; the defaults keep 1.2 m from every wall.
         sway_degrees: amplitude of the gaze's yaw around the walking direction (3 cycles per lap).
         bob: amplitude in metres of the vertical bob (24 steps per lap).
+        gaze_degrees: the gaze's yaw from the walking direction, about which it sways: positive turns
+            it out towards the walls (90 looks straight out of the ellipse), negative in towards the middle.
 
     Returns:
         rotations ``(T, 3, 3)`` and centres ``(T, 3)``, camera-to-world.
@@ -75,8 +78,52 @@ def smooth_path(
     angle = 2 * math.pi * laps * torch.arange(num_frames, dtype=torch.float64) / num_frames
     centers = torch.stack([radii[0] * torch.sin(angle), bob * torch.sin(24 * angle), -radii[1] * torch.cos(angle)], 1)
     heading = torch.atan2(radii[0] * torch.cos(angle), radii[1] * torch.sin(angle))  # direction of the walk
-    yaw = heading + math.radians(sway_degrees) * torch.sin(3 * angle)
+    # the walk runs anticlockwise seen from above (x right, z up), so its outside is to the right: +yaw
+    yaw = heading + math.radians(sway_degrees) * torch.sin(3 * angle) + math.radians(gaze_degrees)
     pitch = math.radians(6.0) + math.radians(4.0) * torch.sin(2 * angle + 1.0)
+    roll = math.radians(2.0) * torch.sin(5 * angle)
+    rotations = look_at(centers, centers + _forward(yaw, pitch), roll)
+    return rotations.float(), centers.float()
+
+
+def orbit_path(
+    num_frames: int,
+    laps: float = 1.0,
+    radii: tuple[float, float] = (2.2, 1.8),
+    focus: tuple[float, float] = (0.0, 0.0),
+    sway_degrees: float = 10.0,
+    pitch_degrees: float = 4.0,
+    bob: float = 0.02,
+) -> tuple[Tensor, Tensor]:
+    """A hand-held walk around an ellipse at eye height that keeps looking at a point moving with it.
+
+    The camera at ``(x, y, z)`` looks at ``(focus[0] * x, 0, focus[1] * z)``: ``(0, 0)`` at the middle of the
+    room, ``(0.6, 0)`` at a point of the line ``z = 0`` ahead of it (things standing across the middle seen
+    square on), factors above 1 out towards the walls. The gaze sways about that direction, with a slight
+    downward tilt, small roll and a step-like height bob, as :func:`smooth_path`.
+
+    Args:
+        num_frames: ``T``.
+        laps: turns around the room over the whole path (anticlockwise seen from above, as smooth_path).
+        radii: ``(x, z)`` half-axes of the ellipse in metres.
+        focus: ``(x, z)`` factors of the looked-at point.
+        sway_degrees: amplitude of the gaze's yaw about the looked-at direction (3 cycles per lap).
+        pitch_degrees: mean downward tilt.
+        bob: amplitude in metres of the vertical bob (24 steps per lap).
+
+    Returns:
+        rotations ``(T, 3, 3)`` and centres ``(T, 3)``, camera-to-world.
+    """
+    _check_frames("orbit_path", num_frames)
+    if not (0 < radii[0] < ROOM_MAX[0] and 0 < radii[1] < ROOM_MAX[2]):
+        raise InputError(f"orbit_path: radii must lie inside the room's half-size, got {radii}")
+    angle = 2 * math.pi * laps * torch.arange(num_frames, dtype=torch.float64) / num_frames
+    centers = torch.stack([radii[0] * torch.sin(angle), bob * torch.sin(24 * angle), -radii[1] * torch.cos(angle)], 1)
+    gaze_x, gaze_z = (focus[0] - 1) * centers[:, 0], (focus[1] - 1) * centers[:, 2]
+    if bool((torch.hypot(gaze_x, gaze_z) < 1e-3).any()):
+        raise InputError(f"orbit_path: with focus {focus} a camera would look at its own position")
+    yaw = torch.atan2(gaze_x, gaze_z) + math.radians(sway_degrees) * torch.sin(3 * angle)
+    pitch = math.radians(pitch_degrees) + math.radians(3.0) * torch.sin(2 * angle + 1.0)
     roll = math.radians(2.0) * torch.sin(5 * angle)
     rotations = look_at(centers, centers + _forward(yaw, pitch), roll)
     return rotations.float(), centers.float()

@@ -1,0 +1,57 @@
+"""What every benchmark's results record: the CPU kind that names the file, the code measured, the render size."""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import re
+import subprocess
+from pathlib import Path
+from typing import Sequence
+
+ROOT = Path(__file__).resolve().parent.parent
+
+__all__ = ["cpu_kind", "source_state", "parse_size"]
+
+
+def cpu_kind(model: str) -> str:
+    """A file-name slug of the CPU's family: the words of its model name before the first one with a digit.
+
+    ``AMD EPYC`` and ``AMD EPYC 7763 64-Core Processor`` -> ``amd-epyc``; ``Intel(R) Xeon(R) Platinum 8480+`` ->
+    ``intel-xeon-platinum``.
+    """
+    words = []
+    for word in re.sub(r"\((r|tm)\)", " ", model.lower()).split():
+        if any(c.isdigit() for c in word) or word in ("cpu", "processor", "@"):
+            break
+        words.append(re.sub(r"[^a-z]+", "", word))
+    return "-".join(w for w in words if w)[:40] or "cpu"
+
+
+def source_state(extra: Sequence[str] = ()) -> dict[str, object]:
+    """The commit, whether the measured code differs from it, and a hash of the library's sources (and ``extra``
+    paths relative to the repository): a long run may see the library edited while it goes on."""
+    digest = hashlib.sha256()
+    paths = [*sorted((ROOT / "seetrek_torch").rglob("*.py"))]
+    for name in extra:
+        target = ROOT / name
+        paths += sorted(target.rglob("*")) if target.is_dir() else [target]
+    for path in paths:
+        if path.is_file():
+            digest.update(path.relative_to(ROOT).as_posix().encode() + b"\0" + path.read_bytes())
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+    dirty = subprocess.run(["git", "status", "--porcelain", "--", "seetrek_torch", *extra],
+                           cwd=ROOT, capture_output=True, text=True)
+    return {"commit": head.stdout.strip() or "unknown", "uncommitted_changes": bool(dirty.stdout.strip()),
+            "sources_sha256": digest.hexdigest()[:16]}
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"WxH"`` -> ``(H, W)``."""
+    try:
+        width, height = (int(part) for part in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be WxH, e.g. 640x480, got {text!r}") from None
+    if width < 64 or height < 64 or width % 2 or height % 2:
+        raise argparse.ArgumentTypeError(f"size must be even and at least 64x64, got {text!r}")
+    return height, width
