@@ -43,14 +43,12 @@ import hashlib
 import inspect
 import json
 import os
-import platform
 import statistics
 import sys
 import time
 import warnings
 from collections import Counter
 from dataclasses import dataclass
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -64,9 +62,10 @@ sys.path.insert(0, str(HERE))
 from sequences import CRF, FPS, Render, cache_dir  # noqa: E402  (benchmarks/ is not a package)
 
 from seetrek_torch import testing as synthetic  # noqa: E402
+from seetrek_torch.geometry.alignment import similarity_alignment  # noqa: E402
 from seetrek_torch.geometry.intrinsics import default_intrinsics  # noqa: E402
 from seetrek_torch.testing.scenes import OBJECT_SCENES, ObjectScene, project_objects, room_diagonal  # noqa: E402
-from run_record import cpu_kind, parse_size, source_state  # noqa: E402
+from run_record import cpu_kind, parse_size, source_state, versions  # noqa: E402
 
 RESULTS = HERE / "results"
 MODES = ("paper", "objects", "objects+poses")
@@ -81,6 +80,8 @@ RATE_OBLIQUITY, PARTIAL_SHARE = 45.0, 0.3  # detection rates: views square enoug
 
 # ---------------------------------------------------------------------------------------------------------------
 # Renders
+
+PACKAGES = ("torch", "onnxruntime", "av", "kornia", "scikit-image", "ultralytics")  # whose versions the results record
 
 
 def _renderer_hash() -> str:
@@ -194,21 +195,6 @@ def _where(item) -> str:
 # Scores
 
 
-def umeyama(source: np.ndarray, target: np.ndarray, with_scale: bool) -> tuple[float, np.ndarray, np.ndarray]:
-    """The similarity (or rigid motion) ``x -> s R x + t`` that best maps ``source`` (N, 3) onto ``target`` (N, 3)."""
-    mu_s, mu_t = source.mean(0), target.mean(0)
-    a, b = source - mu_s, target - mu_t
-    covariance = b.T @ a / len(source)
-    u, d, vt = np.linalg.svd(covariance)
-    sign = np.eye(3)
-    if np.linalg.det(u) * np.linalg.det(vt) < 0:
-        sign[2, 2] = -1
-    rotation = u @ sign @ vt
-    variance = (a ** 2).sum() / len(source)
-    scale = float(np.trace(np.diag(d) @ sign) / variance) if with_scale and variance > 0 else 1.0
-    return scale, rotation, mu_t - scale * rotation @ mu_s
-
-
 @dataclass
 class Truth:
     """The objects a video shows: their classes and world centres (metres)."""
@@ -226,7 +212,10 @@ def score_analysis(analysis, truth: Truth, true_centers: np.ndarray, mode: str, 
     frames = analysis.frame_indices.numpy()
     ok = analysis.step_ok.numpy()
     estimated = analysis.positions.double().numpy()
-    scale, rotation, shift = umeyama(estimated[ok], true_centers[frames][ok], with_scale=mode != "objects+poses")
+    scale, rotation, shift = similarity_alignment(torch.from_numpy(estimated[ok]),
+                                                  torch.from_numpy(true_centers[frames][ok]),
+                                                  with_scale=mode != "objects+poses")
+    rotation, shift = rotation.numpy(), shift.numpy()
     aligned_path = (scale * estimated @ rotation.T + shift)[ok]
     ate = float(np.sqrt(((aligned_path - true_centers[frames][ok]) ** 2).sum(1).mean()))
     objects = analysis.objects or []
@@ -418,19 +407,6 @@ def wait_for_load(limit: float, max_wait_s: float = 300.0, poll_s: float = 10.0)
         time.sleep(poll_s)
 
 
-def _versions() -> dict[str, str]:
-    found = {"python": platform.python_version(), "machine": platform.machine(), "cpus": str(os.cpu_count())}
-    for name in ("torch", "onnxruntime", "av", "kornia", "scikit-image", "ultralytics"):
-        try:
-            found[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            found[name] = "missing"
-    from seetrek_torch.semantics.detector_build import default_detector_path
-
-    found["detector"] = default_detector_path().name
-    return found
-
-
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenes", default=",".join(OBJECT_SCENES), help=f"comma-separated subset of "
@@ -546,7 +522,7 @@ def main(argv: list[str] | None = None) -> int:
         "settings": {"scenes": args.scenes, "frames": args.frames, "size": list(args.size), "runs": args.runs,
                      "smoke": args.smoke, "interval": interval, "keyframes": modules["paper"].config.keyframes,
                      "targets": TARGETS, "found_within": FOUND_WITHIN, "rate_obliquity_deg": RATE_OBLIQUITY},
-        "environment": {**_versions(), "machine": machine, "load_average_start": list(load_start),
+        "environment": {**versions(PACKAGES), "machine": machine, "load_average_start": list(load_start),
                         "load_average_end": list(os.getloadavg()), "source_start": source_start,
                         "source_end": source_state()},
         "scenes": scenes,

@@ -44,18 +44,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
-from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable
 
-from run_record import parse_size, source_state
+from run_record import parse_size, source_state, versions
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_JSON = HERE / "results" / "pipeline.json"
@@ -71,6 +69,8 @@ KERNEL_ENVIRONMENTS = {"auto": {},
 
 # ---------------------------------------------------------------------------------------------------------------
 # The authors' keyframe selection
+
+PACKAGES = ("torch", "onnxruntime", "opencv-python", "ultralytics", "av", "kornia")  # whose versions the results record
 
 
 def authors_selection(counts: list[tuple[int, list[str]]], fps: float, max_frame: int,
@@ -564,19 +564,6 @@ def _machine(kernels: str) -> dict[str, Any]:
     return {"cpu": cpu_info().to_dict(), "kernels_requested": kernels, "environment": KERNEL_ENVIRONMENTS[kernels]}
 
 
-def _versions() -> dict[str, str]:
-    found = {"python": platform.python_version(), "machine": platform.machine(), "cpus": str(os.cpu_count())}
-    for name in ("torch", "onnxruntime", "opencv-python", "ultralytics", "av", "kornia"):
-        try:
-            found[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            found[name] = "missing"
-    from seetrek_torch.semantics.detector_build import default_detector_path
-
-    found["detector"] = default_detector_path().name  # its name carries the graph revision
-    return found
-
-
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--video", type=Path, help="a video file instead of the rendered walk")
@@ -709,7 +696,7 @@ def main(argv: list[str] | None = None) -> int:
         "settings": {"runs": args.runs, "smoke": args.smoke, "interval": paper.interval, "keyframes": paper.keyframes,
                      "fast_overrides": args.fast_overrides, "fast_config": {k: getattr(fast, k) for k in args.fast_overrides},
                      "methods": args.methods, "laps_per_minute": LAPS_PER_MINUTE},
-        "environment": {**_versions(), "machine": machine, "job_kernels": job_kernels,
+        "environment": {**versions(PACKAGES), "machine": machine, "job_kernels": job_kernels,
                         "load_average_start": list(load_start), "load_average_end": list(os.getloadavg()),
                         "source_start": source_start, "source_end": source_end},
         "video": video,

@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import os
+import platform
 import re
 import subprocess
+from importlib import metadata
 from pathlib import Path
 from typing import Sequence
 
 ROOT = Path(__file__).resolve().parent.parent
 
-__all__ = ["cpu_kind", "source_state", "parse_size"]
+__all__ = ["cpu_kind", "source_state", "versions", "parse_size"]
 
 
 def cpu_kind(model: str) -> str:
@@ -44,6 +47,21 @@ def source_state(extra: Sequence[str] = ()) -> dict[str, object]:
                            cwd=ROOT, capture_output=True, text=True)
     return {"commit": head.stdout.strip() or "unknown", "uncommitted_changes": bool(dirty.stdout.strip()),
             "sources_sha256": digest.hexdigest()[:16]}
+
+
+def versions(packages: Sequence[str]) -> dict[str, str]:
+    """Python, the machine, the CPU count, the installed version of each of ``packages`` and the detector file's name
+    (which carries its graph revision)."""
+    found = {"python": platform.python_version(), "machine": platform.machine(), "cpus": str(os.cpu_count())}
+    for name in packages:
+        try:
+            found[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            found[name] = "missing"
+    from seetrek_torch.semantics.detector_build import default_detector_path
+
+    found["detector"] = default_detector_path().name
+    return found
 
 
 def parse_size(text: str) -> tuple[int, int]:

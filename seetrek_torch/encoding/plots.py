@@ -14,6 +14,7 @@ from matplotlib.figure import Figure
 from mpl_toolkits.mplot3d.art3d import Line3DCollection
 
 from .colors import viridis
+from .prompt import object_numbers
 
 __all__ = ["render_bev", "render_trajectory_3d", "object_labels"]
 
@@ -22,12 +23,8 @@ _DPI = 100
 
 def object_labels(objects: Sequence) -> list[str]:
     """``"cat 1"``, ``"cat 2"``, ``"cup 1"``...: each instance's class, numbered per class in order (as in the prompt)."""
-    numbers: dict[str, int] = {}
-    labels = []
-    for instance in objects:
-        numbers[instance.label] = numbers.get(instance.label, 0) + 1
-        labels.append(f"{instance.label} {numbers[instance.label]}")
-    return labels
+    labels = [instance.label for instance in objects]
+    return [f"{label} {number}" for label, number in zip(labels, object_numbers(labels))]
 
 
 def _object_points(objects: Sequence) -> np.ndarray:

@@ -10,7 +10,8 @@ from typing import Any, Optional, Sequence
 
 import torch
 
-__all__ = ["trajectory_scale", "normalized_points", "format_points", "object_entries", "format_objects", "build_prompt",
+__all__ = ["trajectory_scale", "normalized_points", "format_points", "object_entries", "object_numbers",
+           "format_objects", "build_prompt",
            "OBJECT_SENTENCES"]
 
 # the preset "prompt" keys of the objects' and metric sentences, with the wording used where a preset has none
@@ -70,16 +71,23 @@ def object_entries(objects: Optional[Sequence[Any]], positions: torch.Tensor, un
     return [(o.label, (o.position.double() * scale).float()) for o in objects]
 
 
+def object_numbers(labels: Sequence[str]) -> list[int]:
+    """Each instance's number within its class, in order (``cat``, ``cat``, ``cup`` -> 1, 2, 1), as the prompt and
+    the plots name them."""
+    seen: dict[str, int] = {}
+    numbers = []
+    for label in labels:
+        seen[label] = seen.get(label, 0) + 1
+        numbers.append(seen[label])
+    return numbers
+
+
 def format_objects(objects: Sequence[tuple[str, torch.Tensor]], preset: dict[str, Any]) -> list[str]:
     """One line per ``(label, (3,) position)``, numbered per class in order: ``cat 1: (0.40, 0.05, 1.20)``."""
     spec = {**OBJECT_SENTENCES, **preset["prompt"]}
-    numbers: dict[str, int] = {}
-    lines = []
-    for label, position in objects:
-        numbers[label] = numbers.get(label, 0) + 1
-        x, y, z = (float(v) for v in position)
-        lines.append(spec["object_format"].format(label=label, number=numbers[label], x=x, y=y, z=z))
-    return lines
+    labels = [label for label, _ in objects]
+    return [spec["object_format"].format(label=label, number=number, x=float(p[0]), y=float(p[1]), z=float(p[2]))
+            for (label, p), number in zip(objects, object_numbers(labels))]
 
 
 def build_prompt(points: torch.Tensor, frame_numbers: Sequence[int], question: Optional[str], preset: dict[str, Any],

@@ -187,7 +187,7 @@ class Detector:
 
     def class_names(self, frames: torch.Tensor) -> list[list[str]]:
         """The class name of every detection in each of the ``(B, 3, H, W)`` uint8 RGB frames."""
-        return [[self.class_name(c) for c in one.classes.tolist()] for one in self.detect(frames)]
+        return [names for _, _, names in self.labelled(frames)]
 
     def class_sets(self, frames: torch.Tensor) -> list[frozenset[str]]:
         """The names of the classes detected in each of the ``(B, 3, H, W)`` uint8 RGB frames."""
