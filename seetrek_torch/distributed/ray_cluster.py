@@ -37,22 +37,35 @@ sys.exit(scripts.main())
 """
 
 
-def _descendants(pid: int) -> list[int]:
-    """The processes below ``pid`` (from /proc; none where there is no /proc)."""
-    children: dict[int, list[int]] = {}
+def _live_processes() -> list[tuple[int, int, int]]:
+    """(pid, parent pid, session id) of every process not yet a zombie (from /proc; none where there is none)."""
+    found = []
     for entry in Path("/proc").glob("[0-9]*/stat"):
         try:
             # the name, in parentheses, may hold spaces: the fields after it are split
-            fields = entry.read_text().rsplit(")", 1)[1].split()
-        except (OSError, IndexError):
+            state, parent, _group, session = entry.read_text().rsplit(")", 1)[1].split()[:4]
+        except (OSError, ValueError):
             continue
-        children.setdefault(int(fields[1]), []).append(int(entry.parent.name))
-    found, stack = [], [pid]
+        if state not in "ZX":
+            found.append((int(entry.parent.name), int(parent), int(session)))
+    return found
+
+
+def _processes_of(leader: int) -> list[int]:
+    """The live processes of the session ``leader`` started, and every process below it (an orphan of the
+    session lands under init but keeps the session; a process that made a session of its own stays below)."""
+    processes = _live_processes()
+    children: dict[int, list[int]] = {}
+    for pid, parent, _session in processes:
+        children.setdefault(parent, []).append(pid)
+    found = {pid for pid, _parent, session in processes if session == leader}
+    stack = [leader, *found]
     while stack:
         for child in children.get(stack.pop(), []):
-            found.append(child)
-            stack.append(child)
-    return found
+            if child not in found:
+                found.add(child)
+                stack.append(child)
+    return sorted(found)
 
 
 def _free_port() -> int:
@@ -124,18 +137,20 @@ class LocalRayCluster:
         return len(self.nodes) - 1
 
     def remove_node(self, index: int) -> None:
-        """Kill node ``index`` and every process of it at once, as a lost machine: SIGKILL to its process group
-        and to each process below it (Ray's workers have groups of their own)."""
+        """Kill node ``index`` and every process of it at once, as a lost machine: SIGKILL to each process of its
+        session and below it (Ray's workers have process groups of their own), again until none is left, since
+        a process may have been forked while the others died."""
         node = self.nodes[index]
-        for pid in _descendants(node.pid):
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-        try:
-            os.killpg(node.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
+        deadline = time.monotonic() + self.timeout
+        while pids := _processes_of(node.pid):
+            if time.monotonic() > deadline:
+                raise SeeTrekError(f"processes {pids} of Ray node {index} outlived SIGKILL for {self.timeout:.0f} s")
+            for pid in pids:
+                try:
+                    os.kill(pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+            time.sleep(0.05)
         node.wait()
 
     def stop(self) -> None:
