@@ -61,7 +61,7 @@ def test_a_box_without_points_or_pose_is_left_out_and_never_nan():
     with pytest.warns(UserWarning, match="none of its 1 boxes"):
         assert find_objects(Boxes(torch.tensor([0]), torch.tensor([[0.0, 0, 5, 5]]), torch.tensor([0.5]), ["cup"]),
                             torch.eye(3)[None], torch.zeros(1, 3), torch.tensor([True]), [(0, board.float())], K,
-                            torch.tensor([0]), "clip") == []
+                            torch.tensor([0]), (240, 320), "clip") == []
 
 
 def test_detections_merge_by_class_and_place():
@@ -84,7 +84,7 @@ def test_a_part_box_of_an_object_is_not_another_object():
     boxes = Boxes(torch.tensor([0, 0, 1]), torch.tensor([whole, part, whole]), torch.tensor([0.9, 0.5, 0.9]),
                   ["cat", "cat", "cat"])
     found = find_objects(boxes, torch.eye(3).expand(2, 3, 3), torch.zeros(2, 3), torch.tensor([True, True]),
-                         [(0, board.float())], K, torch.tensor([0, 4]), "clip")
+                         [(0, board.float())], K, torch.tensor([0, 4]), (240, 320), "clip")
     assert [(o.label, len(o.frames)) for o in found] == [("cat", 2)]
 
 

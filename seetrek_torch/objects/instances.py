@@ -4,14 +4,16 @@ Greedy in time order: a detection joins the nearest instance of its class within
 has no detection of its frame yet (two boxes of a class in one frame are two objects), else starts one.
 The radius is a share of the median distance from the camera to the lifted detections, so it scales
 with the path (relative scale) and needs no metric units. Instances of a class that end up within the
-radius of each other and share no frame are then joined. An instance seen in fewer than ``MIN_FRAMES``
-frames is dropped as a stray detection.
+radius of each other and share no frame are then joined, and so are those, anywhere, that share no frame
+and look alike (:mod:`.appearance`: an object met again after the path has drifted); such an instance is
+placed where it was first seen, as the odometry's drift grows along the path. An instance seen in fewer
+than ``MIN_FRAMES`` frames is dropped as a stray detection.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable, Optional
 
 import torch
 
@@ -48,7 +50,8 @@ class ObjectInstance:
 
 
 def merge_detections(labels: list[str], positions: torch.Tensor, frames: torch.Tensor, scores: torch.Tensor,
-                     distances: torch.Tensor, frame_numbers: torch.Tensor) -> list[ObjectInstance]:
+                     distances: torch.Tensor, frame_numbers: torch.Tensor,
+                     alike: Optional[Callable[[list[int], list[int]], bool]] = None) -> list[ObjectInstance]:
     """Instances from lifted detections.
 
     Args:
@@ -58,6 +61,8 @@ def merge_detections(labels: list[str], positions: torch.Tensor, frames: torch.T
         scores: (D,) float32 confidences.
         distances: (D,) camera-to-detection distances, for the merge radius.
         frame_numbers: (M,) long source frame numbers of the sampled frames.
+        alike: whether two groups of detections (indices into the above) show one object by their looks;
+            None: by their positions alone.
 
     Returns:
         the instances, by class name, then in the order they were first seen.
@@ -86,32 +91,50 @@ def merge_detections(labels: list[str], positions: torch.Tensor, frames: torch.T
         members[best].append(index)
         sums[best] += positions[index].double()
         seen[best].add(frame)
-    kinds, members, seen = _joined(kinds, members, seen, positions, radius)
+    kinds, members, seen, placed = _joined(kinds, members, seen, positions, radius, alike)
     found = []
-    for kind, group, where in zip(kinds, members, seen):
+    for kind, group, where, place in zip(kinds, members, seen, placed):
         if len(where) < MIN_FRAMES:
             continue
-        found.append(ObjectInstance(kind, positions[group].median(dim=0).values.float(),
+        found.append(ObjectInstance(kind, positions[place].median(dim=0).values.float(),
                                     frame_numbers[sorted(where)], float(scores[group].mean())))
     return sorted(found, key=lambda o: (o.label, int(o.frames[0])))
 
 
-def _joined(kinds: list[str], members: list[list[int]], seen: list[set], positions: torch.Tensor,
-            radius: float) -> tuple[list[str], list[list[int]], list[set]]:
-    """Instances of a class whose centroids lie within ``radius`` and that share no frame, joined, nearest first.
+def _joined(kinds: list[str], members: list[list[int]], seen: list[set], positions: torch.Tensor, radius: float,
+            alike: Optional[Callable[[list[int], list[int]], bool]]
+            ) -> tuple[list[str], list[list[int]], list[set], list[list[int]]]:
+    """Instances of a class that share no frame joined, nearest first: those whose centroids lie within
+    ``radius``, then those that look ``alike``.
 
     The greedy pass splits an object whose early detections lay apart (a first, poorly triangulated view)
-    from the rest; joined, the centroids settle.
+    from the rest; joined, the centroids settle. Returns the instances and, per instance, the detections
+    that place it: all of them, except that of two groups joined by their looks only the first seen's.
     """
+    unlike: set[tuple[tuple[int, ...], tuple[int, ...]]] = set()  # pairs of groups found to look different
+    placing = [list(group) for group in members]
     while True:
         centroids = [positions[group].double().mean(dim=0) for group in members]
-        pairs = [(float((centroids[a] - centroids[b]).norm()), a, b)
-                 for a in range(len(kinds)) for b in range(a + 1, len(kinds))
-                 if kinds[a] == kinds[b] and not (seen[a] & seen[b])]
-        close = [pair for pair in pairs if pair[0] <= radius]
-        if not close:
-            return kinds, members, seen
-        _, a, b = min(close)
+        pairs = sorted((float((centroids[a] - centroids[b]).norm()), a, b)
+                       for a in range(len(kinds)) for b in range(a + 1, len(kinds))
+                       if kinds[a] == kinds[b] and not (seen[a] & seen[b]))
+        join = next(((a, b) for distance, a, b in pairs if distance <= radius), None)
+        near = join is not None
+        for _, a, b in pairs if join is None and alike is not None else []:
+            key = (tuple(members[a]), tuple(members[b]))
+            if key in unlike:
+                continue
+            if alike(members[a], members[b]):
+                join = a, b
+                break
+            unlike.add(key)
+        if join is None:
+            return kinds, members, seen, placing
+        a, b = join
+        if near:
+            placing[a] += placing[b]
+        elif min(seen[b]) < min(seen[a]):
+            placing[a] = placing[b]
         members[a] += members[b]
         seen[a] |= seen[b]
-        del kinds[b], members[b], seen[b]
+        del kinds[b], members[b], seen[b], placing[b]

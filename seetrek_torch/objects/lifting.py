@@ -1,9 +1,10 @@
 """Detector boxes lifted to 3D: the depth of the odometry's triangulated points that fall in each box.
 
 A box's position is the point on the ray through its centre at the depth of the nearest quarter of the
-points that project into its middle (the central half of its width and height). The box's middle keeps
-points of its neighbours out; the near quantile keeps points of the background seen through or around
-the object out (a wall behind a board), without needing as many points as a clustering would.
+points that project into its middle (the central half of its width and height), or into the whole box where
+its middle holds too few (a smooth object: a cup's plain side has no corners to triangulate). The box's
+middle keeps points of its neighbours out; the near quantile keeps points of the background seen through or
+around the object out (a wall behind a board), without needing as many points as a clustering would.
 """
 
 from __future__ import annotations
@@ -15,8 +16,8 @@ from ..semantics.boxes import Boxes
 __all__ = ["lift_boxes"]
 
 NEAR_QUANTILE = 0.25  # the object's surface is the nearest thing in its box
-MIDDLE = 0.5  # the share of the box's width and height whose points count
-MIN_POINTS = 5  # fewer points in a box's middle give no depth
+SHARES = (0.5, 1.0)  # the shares of the box's width and height whose points count, tried in turn
+MIN_POINTS = 5  # fewer points in a box give no depth
 WINDOW = 12  # sampled frames either side whose keyframes' points are projected into a frame
 
 
@@ -66,10 +67,12 @@ def lift_boxes(boxes: Boxes, rotations: torch.Tensor, centers: torch.Tensor, usa
 
 
 def _box_depth(xyxy: torch.Tensor, pixels: torch.Tensor, depths: torch.Tensor):
-    """The near-quantile depth of the points projecting into the box's middle; None with too few."""
+    """The near-quantile depth of the points projecting into the box's middle, else into the whole box; None
+    with too few in both."""
     middle = (xyxy[:2] + xyxy[2:]) / 2
-    half = (xyxy[2:] - xyxy[:2]) * MIDDLE / 2
-    inside = ((pixels[:, :2] - middle).abs() <= half).all(dim=1)
-    if int(inside.sum()) < MIN_POINTS:
-        return None
-    return float(torch.quantile(depths[inside], NEAR_QUANTILE))
+    for share in SHARES:
+        half = (xyxy[2:] - xyxy[:2]) * share / 2
+        inside = ((pixels[:, :2] - middle).abs() <= half).all(dim=1)
+        if int(inside.sum()) >= MIN_POINTS:
+            return float(torch.quantile(depths[inside], NEAR_QUANTILE))
+    return None

@@ -20,6 +20,7 @@ from ..geometry.intrinsics import parse_intrinsics, scale_intrinsics
 from ..geometry.alignment import similarity_alignment
 from ..geometry.known_poses import PosesInput, sampled_poses
 from ..geometry.odometry import Odometry, StepStatus
+from ..objects.appearance import FrameFeatures
 from ..objects.scene import find_objects, moved_objects
 from ..runtime.threads import available_cores, prefetch, torch_threads
 from ..semantics.boxes import Boxes
@@ -37,6 +38,9 @@ class CameraTracker:
         config: the settings (intrinsics, fov_degrees, odometry_width, max_features, scale).
         height, width: source frame size.
         features: a shared feature extractor, or None to make one.
+
+    With ``config.objects`` it keeps every sampled frame's keypoints (``appearance``), to know the objects
+    seen again.
     """
 
     def __init__(self, config: SeeTrekConfig, height: int, width: int, features: Optional[BinaryFeatures] = None):
@@ -45,6 +49,8 @@ class CameraTracker:
         self.features = features if features is not None else BinaryFeatures(max_keypoints=config.max_features)
         scaled = scale_intrinsics(self.intrinsics, self.size[1] / width, self.size[0] / height)
         self.odometry = Odometry(scaled, scale=config.scale)
+        self.appearance = (FrameFeatures((width / self.size[1], height / self.size[0])) if config.objects
+                           else None)
 
     def describe(self, grey: torch.Tensor) -> dict[str, torch.Tensor]:
         """Keypoints of a chunk of grey frames (B, 1, h, w) at ``size``: the stateless half, safe in another thread."""
@@ -55,6 +61,8 @@ class CameraTracker:
         for b in range(found["mask"].shape[0]):
             keep = found["mask"][b]
             self.odometry.update(found["keypoints"][b][keep], found["descriptors"][b][keep])
+            if self.appearance is not None:
+                self.appearance.add(found["keypoints"][b][keep], found["descriptors"][b][keep])
 
     def update(self, grey: torch.Tensor) -> None:
         """Track a chunk of consecutive sampled grey frames (B, 1, h, w) at ``size``."""
@@ -205,7 +213,8 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
         rotations, centers, status = tracker.poses()
         if config.objects:
             objects = find_objects(boxes, rotations, centers, status != int(StepStatus.HELD), tracker.odometry.points(),
-                                   tracker.intrinsics, frame_indices, info.name)
+                                   tracker.intrinsics, frame_indices,
+                                   (int(info.height), int(info.width)), info.name, tracker.appearance)
     if poses is not None:
         known_rotations, known_centers, known = sampled_poses(poses, frame_indices, info.fps, info.num_frames)
         if objects is not None:
