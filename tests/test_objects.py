@@ -51,6 +51,16 @@ def test_a_box_is_placed_at_its_object_not_the_wall_behind_it():
     assert torch.allclose(positions[0], torch.tensor([0.2, -0.1, 2.0]), atol=0.03)
 
 
+def test_a_box_with_no_points_in_its_middle_takes_the_depth_of_its_edges():
+    # a smooth cup: corners only along its outline, none in the middle half of its box
+    outline = _board(2.0, 0.3)
+    outline = outline[(outline[:, :2].abs() > 0.2).any(dim=1)]
+    boxes = Boxes(torch.tensor([0]), torch.tensor([_box_of(outline)], dtype=torch.float32), torch.tensor([0.9]), ["cup"])
+    positions, lifted = lift_boxes(boxes, torch.eye(3)[None], torch.zeros(1, 3), torch.tensor([True]),
+                                   [(0, outline.float())], K)
+    assert lifted.tolist() == [True] and torch.allclose(positions[0], torch.tensor([0.0, 0.0, 2.0]), atol=0.03)
+
+
 def test_a_box_without_points_or_pose_is_left_out_and_never_nan():
     board = _board(2.0, 0.3)
     boxes = Boxes(torch.tensor([0, 0, 1]), torch.tensor([_box_of(board), [0, 0, 5, 5], _box_of(board)]),
@@ -85,6 +95,20 @@ def test_a_part_box_of_an_object_is_not_another_object():
                   ["cat", "cat", "cat"])
     found = find_objects(boxes, torch.eye(3).expand(2, 3, 3), torch.zeros(2, 3), torch.tensor([True, True]),
                          [(0, board.float())], K, torch.tensor([0, 4]), (240, 320), "clip")
+    assert [(o.label, len(o.frames)) for o in found] == [("cat", 2)]
+
+
+@pytest.mark.parametrize("second", ["inside the better box", "around the better box", "a sliver on the edge"])
+def test_a_second_box_of_one_object_in_a_frame_is_not_another_object(second):
+    board = _board(2.0, 0.3)
+    x1, y1, x2, y2 = _box_of(board)
+    other = {"inside the better box": [x1, y1, x2, (y1 + y2) / 2], "around the better box": [x1 - 20, y1 - 20, x2 + 30, y2],
+             "a sliver on the edge": [x2 - 4, 0.0, 320.0, y2]}[second]
+    boxes = Boxes(torch.tensor([0, 0, 1, 1]), torch.tensor([[x1, y1, x2, y2], other] * 2),
+                  torch.tensor([0.9, 0.5] * 2), ["cat"] * 4)
+    cloud = torch.cat([board, _board(2.0, 1.5, count=31)]).float()  # the board and what stands beside it
+    found = find_objects(boxes, torch.eye(3).expand(2, 3, 3), torch.zeros(2, 3), torch.tensor([True, True]),
+                         [(0, cloud)], K, torch.tensor([0, 4]), (240, 320), "clip")
     assert [(o.label, len(o.frames)) for o in found] == [("cat", 2)]
 
 
