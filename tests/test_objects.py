@@ -87,6 +87,21 @@ def test_detections_merge_by_class_and_place():
     assert {tuple(o.position.round().tolist()) for o in found if o.label == "cat"} == {(0.0, 0.0, 2.0), (1.0, 0.0, 2.0)}
 
 
+def test_a_second_box_in_one_frame_does_not_split_an_object_but_two_side_by_side_stay_two():
+    # frames 0-5: one cat, placed 0.15 m further right from frame 3 on; frame 2 has a second box 0.2 m right
+    # of it (a part the detector boxed twice), which the later detections are nearer to
+    labels = ["cat"] * 7
+    places = torch.tensor([[0.0, 0.0, 2.0]] * 3 + [[0.15, 0.0, 2.0]] * 3 + [[0.2, 0.0, 2.0]])
+    frames = torch.tensor([0, 1, 2, 3, 4, 5, 2])
+    found = merge_detections(labels, places, frames, torch.full((7,), 0.8), torch.full((7,), 2.0), torch.arange(6) * 4)
+    assert [o.frames.tolist() for o in found] == [[0, 4, 8, 12, 16, 20]]
+    # two cats 0.2 m apart, within the merge radius, side by side in frames 0-3: two objects
+    found = merge_detections(["cat"] * 8, torch.tensor([[0.0, 0.0, 2.0], [0.2, 0.0, 2.0]] * 4),
+                             torch.tensor([0, 0, 1, 1, 2, 2, 3, 3]), torch.full((8,), 0.8), torch.full((8,), 2.0),
+                             torch.arange(4) * 4)
+    assert len(found) == 2
+
+
 def test_a_part_box_of_an_object_is_not_another_object():
     board = _board(2.0, 0.3)
     whole = _box_of(board)

@@ -20,7 +20,7 @@ from ..semantics.boxes import Boxes
 __all__ = ["FrameFeatures", "BoxViews", "MATCHES", "VIEWS"]
 
 MATCHES = 5  # matches at one place in both boxes that make two detections one object
-VIEWS = 6  # detections of an instance compared: those with the most keypoints in their box
+VIEWS = 8  # detections of an instance compared: those with the most keypoints in their box
 RATIO, MAX_HAMMING = 0.8, 0.25  # the matcher's ratio test and Hamming bound (a share of the bits)
 PLACE = 0.15  # two matched keypoints are at one place when their box coordinates differ by less
 _BIT_WEIGHTS = 2 ** torch.arange(8, dtype=torch.uint8)

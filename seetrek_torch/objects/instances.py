@@ -4,7 +4,8 @@ Greedy in time order: a detection joins the nearest instance of its class within
 has no detection of its frame yet (two boxes of a class in one frame are two objects), else starts one.
 The radius is a share of the median distance from the camera to the lifted detections, so it scales
 with the path (relative scale) and needs no metric units. Instances of a class that end up within the
-radius of each other and share no frame are then joined, and so are those, anywhere, that share no frame
+radius of each other and that fewer than ``TOGETHER`` frames show side by side are then joined (one frame
+with two boxes of one object must not split it for good), and so are those, anywhere, that share no frame
 and look alike (:mod:`.appearance`: an object met again after the path has drifted); such an instance is
 placed where it was first seen, as the odometry's drift grows along the path. An instance seen in fewer
 than ``MIN_FRAMES`` frames is dropped as a stray detection.
@@ -21,6 +22,7 @@ __all__ = ["ObjectInstance", "merge_detections", "MERGE_FRACTION", "MIN_FRAMES"]
 
 MERGE_FRACTION = 0.3  # merge radius over the median camera-to-detection distance
 MIN_FRAMES = 2
+TOGETHER = 2  # frames that show two instances of a class side by side keep them apart
 
 
 @dataclass
@@ -104,8 +106,8 @@ def merge_detections(labels: list[str], positions: torch.Tensor, frames: torch.T
 def _joined(kinds: list[str], members: list[list[int]], seen: list[set], positions: torch.Tensor, radius: float,
             alike: Optional[Callable[[list[int], list[int]], bool]]
             ) -> tuple[list[str], list[list[int]], list[set], list[list[int]]]:
-    """Instances of a class that share no frame joined, nearest first: those whose centroids lie within
-    ``radius``, then those that look ``alike``.
+    """Instances of a class joined, nearest first: those whose centroids lie within ``radius`` and that fewer
+    than ``TOGETHER`` frames show together, then those that look ``alike`` and share no frame.
 
     The greedy pass splits an object whose early detections lay apart (a first, poorly triangulated view)
     from the rest; joined, the centroids settle. Returns the instances and, per instance, the detections
@@ -117,10 +119,12 @@ def _joined(kinds: list[str], members: list[list[int]], seen: list[set], positio
         centroids = [positions[group].double().mean(dim=0) for group in members]
         pairs = sorted((float((centroids[a] - centroids[b]).norm()), a, b)
                        for a in range(len(kinds)) for b in range(a + 1, len(kinds))
-                       if kinds[a] == kinds[b] and not (seen[a] & seen[b]))
+                       if kinds[a] == kinds[b] and len(seen[a] & seen[b]) < TOGETHER)
         join = next(((a, b) for distance, a, b in pairs if distance <= radius), None)
         near = join is not None
         for _, a, b in pairs if join is None and alike is not None else []:
+            if seen[a] & seen[b]:
+                continue
             key = (tuple(members[a]), tuple(members[b]))
             if key in unlike:
                 continue
