@@ -18,7 +18,7 @@ from typing import Any, Callable, Optional
 
 import torch
 
-__all__ = ["ObjectInstance", "merge_detections", "MERGE_FRACTION", "MIN_FRAMES"]
+__all__ = ["ObjectInstance", "merge_detections", "MERGE_FRACTION", "MIN_FRAMES", "TOGETHER"]
 
 MERGE_FRACTION = 0.3  # merge radius over the median camera-to-detection distance
 MIN_FRAMES = 2
@@ -114,6 +114,16 @@ def _joined(kinds: list[str], members: list[list[int]], seen: list[set], positio
     that place it: all of them, except that of two groups joined by their looks only the first seen's.
     """
     unlike: set[tuple[tuple[int, ...], tuple[int, ...]]] = set()  # pairs of groups found to look different
+
+    def looks_alike(a: int, b: int) -> bool:
+        key = (tuple(members[a]), tuple(members[b]))
+        if key in unlike:
+            return False
+        if alike(members[a], members[b]):
+            return True
+        unlike.add(key)
+        return False
+
     placing = [list(group) for group in members]
     while True:
         centroids = [positions[group].double().mean(dim=0) for group in members]
@@ -122,16 +132,8 @@ def _joined(kinds: list[str], members: list[list[int]], seen: list[set], positio
                        if kinds[a] == kinds[b] and len(seen[a] & seen[b]) < TOGETHER)
         join = next(((a, b) for distance, a, b in pairs if distance <= radius), None)
         near = join is not None
-        for _, a, b in pairs if join is None and alike is not None else []:
-            if seen[a] & seen[b]:
-                continue
-            key = (tuple(members[a]), tuple(members[b]))
-            if key in unlike:
-                continue
-            if alike(members[a], members[b]):
-                join = a, b
-                break
-            unlike.add(key)
+        if not near and alike is not None:
+            join = next(((a, b) for _, a, b in pairs if not (seen[a] & seen[b]) and looks_alike(a, b)), None)
         if join is None:
             return kinds, members, seen, placing
         a, b = join

@@ -72,11 +72,7 @@ def smooth_path(
     Returns:
         rotations ``(T, 3, 3)`` and centres ``(T, 3)``, camera-to-world.
     """
-    _check_frames("smooth_path", num_frames)
-    if not (0 < radii[0] < ROOM_MAX[0] and 0 < radii[1] < ROOM_MAX[2]):
-        raise InputError(f"smooth_path: radii must lie inside the room's half-size, got {radii}")
-    angle = 2 * math.pi * laps * torch.arange(num_frames, dtype=torch.float64) / num_frames
-    centers = torch.stack([radii[0] * torch.sin(angle), bob * torch.sin(24 * angle), -radii[1] * torch.cos(angle)], 1)
+    angle, centers = _ellipse_walk("smooth_path", num_frames, laps, radii, bob)
     heading = torch.atan2(radii[0] * torch.cos(angle), radii[1] * torch.sin(angle))  # direction of the walk
     # the walk runs anticlockwise seen from above (x right, z up), so its outside is to the right: +yaw
     yaw = heading + math.radians(sway_degrees) * torch.sin(3 * angle) + math.radians(gaze_degrees)
@@ -114,11 +110,7 @@ def orbit_path(
     Returns:
         rotations ``(T, 3, 3)`` and centres ``(T, 3)``, camera-to-world.
     """
-    _check_frames("orbit_path", num_frames)
-    if not (0 < radii[0] < ROOM_MAX[0] and 0 < radii[1] < ROOM_MAX[2]):
-        raise InputError(f"orbit_path: radii must lie inside the room's half-size, got {radii}")
-    angle = 2 * math.pi * laps * torch.arange(num_frames, dtype=torch.float64) / num_frames
-    centers = torch.stack([radii[0] * torch.sin(angle), bob * torch.sin(24 * angle), -radii[1] * torch.cos(angle)], 1)
+    angle, centers = _ellipse_walk("orbit_path", num_frames, laps, radii, bob)
     gaze_x, gaze_z = (focus[0] - 1) * centers[:, 0], (focus[1] - 1) * centers[:, 2]
     if bool((torch.hypot(gaze_x, gaze_z) < 1e-3).any()):
         raise InputError(f"orbit_path: with focus {focus} a camera would look at its own position")
@@ -174,6 +166,18 @@ def static_path(
         rotations ``(T, 3, 3)`` and centres ``(T, 3)``, camera-to-world.
     """
     return pan_path(num_frames, center, yaw_degrees, 0.0, pitch_degrees)
+
+
+def _ellipse_walk(name: str, num_frames: int, laps: float, radii: tuple[float, float],
+                  bob: float) -> tuple[Tensor, Tensor]:
+    """The angle ``(T,)`` along an anticlockwise ellipse at eye height and the centres ``(T, 3)`` float64 of a
+    walk round it with a step-like height bob (24 steps per lap), after checking the arguments."""
+    _check_frames(name, num_frames)
+    if not (0 < radii[0] < ROOM_MAX[0] and 0 < radii[1] < ROOM_MAX[2]):
+        raise InputError(f"{name}: radii must lie inside the room's half-size, got {radii}")
+    angle = 2 * math.pi * laps * torch.arange(num_frames, dtype=torch.float64) / num_frames
+    centers = torch.stack([radii[0] * torch.sin(angle), bob * torch.sin(24 * angle), -radii[1] * torch.cos(angle)], 1)
+    return angle, centers
 
 
 def _check_frames(name: str, num_frames: int) -> None:

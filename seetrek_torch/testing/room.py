@@ -94,8 +94,7 @@ class Poster:
     @property
     def height(self) -> float:
         """Height in metres."""
-        shown = photo(self.image, self.crop, self.mirror)
-        return self.width * shown.shape[1] / shown.shape[2]
+        return _shown_height(self)
 
     def corners(self) -> Tensor:
         """World coordinates ``(4, 3)`` of the top-left, top-right, bottom-right, bottom-left corners."""
@@ -138,8 +137,7 @@ class Board:
     @property
     def height(self) -> float:
         """Height of the photo in metres."""
-        shown = photo(self.image, self.crop, self.mirror)
-        return self.width * shown.shape[1] / shown.shape[2]
+        return _shown_height(self)
 
     def axes(self) -> Tensor:
         """``(3, 3)`` rows: the photo's rightward and downward directions and the direction it faces
@@ -164,6 +162,12 @@ def _check_shown(kind: str, item: "Poster | Board") -> None:
         raise InputError(f"{kind} {item.image!r}: width must be positive metres, got {item.width!r}")
     if not (isinstance(item.frame, (int, float)) and item.frame >= 0):
         raise InputError(f"{kind} {item.image!r}: frame must be >= 0 metres, got {item.frame!r}")
+
+
+def _shown_height(item: "Poster | Board") -> float:
+    """Height in metres of a poster's or board's photo: its width over the (cropped) photo's aspect ratio."""
+    shown = photo(item.image, item.crop, item.mirror)
+    return item.width * shown.shape[1] / shown.shape[2]
 
 
 def _checked_crop(name: str, crop) -> tuple[float, float, float, float]:
