@@ -20,7 +20,7 @@ from ..semantics.boxes import Boxes
 __all__ = ["FrameFeatures", "BoxViews", "MATCHES", "VIEWS"]
 
 MATCHES = 5  # matches at one place in both boxes that make two detections one object
-VIEWS = 8  # detections of an instance compared: those with the most keypoints in their box
+VIEWS = 8  # detections of an instance compared, spread over the frames it was seen in
 RATIO, MAX_HAMMING = 0.8, 0.25  # the matcher's ratio test and Hamming bound (a share of the bits)
 PLACE = 0.15  # two matched keypoints are at one place when their box coordinates differ by less
 _BIT_WEIGHTS = 2 ** torch.arange(8, dtype=torch.uint8)
@@ -39,9 +39,6 @@ class FrameFeatures:
         self._keypoints: list[torch.Tensor] = []
         self._packed: list[torch.Tensor] = []
 
-    def __len__(self) -> int:
-        return len(self._keypoints)
-
     def add(self, keypoints: torch.Tensor, descriptors: torch.Tensor) -> None:
         """The next sampled frame's (N, 2) x, y keypoints and (N, D) +-1 descriptors (D a multiple of 8)."""
         bits = (descriptors > 0).reshape(descriptors.shape[0], -1, 8).to(torch.uint8)
@@ -59,8 +56,8 @@ class FrameFeatures:
         inside = ((keypoints >= xyxy[:2]) & (keypoints <= xyxy[2:])).all(dim=1)
         size = (xyxy[2:] - xyxy[:2]).clamp(min=1.0)
         packed = self._packed[frame][inside]
-        bits = (packed[:, :, None] & _BIT_WEIGHTS) > 0
-        return (keypoints[inside] - xyxy[:2]) / size, bits.reshape(packed.shape[0], packed.shape[1] * 8).float() * 2 - 1
+        bits = ((packed[:, :, None] & _BIT_WEIGHTS) > 0).reshape(packed.shape[0], packed.shape[1] * 8)
+        return (keypoints[inside] - xyxy[:2]) / size, bits.float() * 2 - 1
 
 
 class BoxViews:
@@ -83,7 +80,7 @@ class BoxViews:
     def alike(self, group_a: list[int], group_b: list[int]) -> bool:
         """Whether some box of ``group_a`` and some of ``group_b`` (box indices) show one object: ``MATCHES``
         of their keypoints match at one place in both (see the module's docstring); up to ``VIEWS`` boxes
-        of each group, those with the most keypoints, are compared."""
+        of each group, spread over its frames, are compared."""
         views_a, views_b = self._best(group_a), self._best(group_b)
         for places_a, descriptors_a in views_a:
             for places_b, descriptors_b in views_b:
