@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Mapping, Optional, Sequence
 
 from ..errors import SeeTrekError
-from .ray_session import RAY_CLUSTER_ENV, RAY_LOOPBACK
+from .ray_session import RAY_CLUSTER_ENV, RAY_LOOPBACK, keep_ray_on_loopback
 
 __all__ = ["LocalRayCluster"]
 
@@ -91,8 +91,7 @@ class LocalRayCluster:
 
     def __init__(self, cpus: Sequence[int] = (1, 1), env: Optional[Mapping[str, str]] = None,
                  timeout: float = 120.0) -> None:
-        if "ray" not in sys.modules:
-            os.environ[RAY_CLUSTER_ENV] = "0"
+        keep_ray_on_loopback()
         self.cpus, self.timeout = list(cpus), timeout
         self.env = {**os.environ, RAY_CLUSTER_ENV: "0", **(env or {})}
         self.env.pop("RAY_ADDRESS", None)

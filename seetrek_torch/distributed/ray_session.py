@@ -10,7 +10,7 @@ from typing import Any, Iterator, Optional
 
 from ..errors import ConfigError, MissingDependencyError
 
-__all__ = ["RAY_LOOPBACK", "RAY_CLUSTER_ENV", "import_ray", "start_local_ray", "open_session"]
+__all__ = ["RAY_LOOPBACK", "RAY_CLUSTER_ENV", "import_ray", "keep_ray_on_loopback", "start_local_ray", "open_session"]
 
 RAY_LOOPBACK = "127.0.0.1"
 # "0": Ray takes loopback as this node's address; on (Linux's default) it takes the machine's network address and
@@ -45,8 +45,7 @@ def start_local_ray(**options: Any) -> None:
     if fixed:
         raise ConfigError(f"start_local_ray: {fixed} cannot be given: it starts a local Ray on {RAY_LOOPBACK}; "
                           "to join a cluster, pass preprocess(ray_address=...) or call ray.init yourself")
-    if "ray" not in sys.modules:
-        os.environ[RAY_CLUSTER_ENV] = "0"
+    keep_ray_on_loopback()
     ray = import_ray()
     ray.init(**{"include_dashboard": False, "logging_level": "WARNING", **options},
              address="local", _node_ip_address=RAY_LOOPBACK)
@@ -54,6 +53,13 @@ def start_local_ray(**options: Any) -> None:
     if node != RAY_LOOPBACK:
         warnings.warn(f"Ray was imported before {RAY_CLUSTER_ENV}=0 was set: the local Ray listens on {node}, not "
                       f"{RAY_LOOPBACK}; set the variable before importing ray", stacklevel=2)
+
+
+def keep_ray_on_loopback() -> None:
+    """Set ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` in ``os.environ`` if Ray is not imported yet (Ray reads it once,
+    at its import; with it, 127.0.0.1 stays the address of the processes Ray starts)."""
+    if "ray" not in sys.modules:
+        os.environ[RAY_CLUSTER_ENV] = "0"
 
 
 @contextlib.contextmanager

@@ -11,7 +11,7 @@ from typing import Any, Optional, Sequence
 import torch
 
 __all__ = ["trajectory_scale", "normalized_points", "format_points", "object_entries", "object_numbers",
-           "format_objects", "build_prompt",
+           "format_objects", "build_prompt", "analysis_prompt",
            "OBJECT_SENTENCES"]
 
 # the preset "prompt" keys of the objects' and metric sentences, with the wording used where a preset has none
@@ -109,3 +109,10 @@ def build_prompt(points: torch.Tensor, frame_numbers: Sequence[int], question: O
     if objects:
         text = "\n".join([text, spec["objects"], *format_objects(objects, preset)])
     return f"{text}\n{question}" if question else text
+
+
+def analysis_prompt(analysis: Any, points: torch.Tensor, frame_numbers: Sequence[int], question: Optional[str],
+                    preset: dict[str, Any]) -> str:
+    """:func:`build_prompt` for keyframes of a ``VideoAnalysis``: with its objects (if it has them) and units."""
+    objects = object_entries(analysis.objects, analysis.positions, analysis.units)
+    return build_prompt(points, frame_numbers, question, preset, objects, analysis.units)

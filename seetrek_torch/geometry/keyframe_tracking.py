@@ -135,7 +135,7 @@ class KeyframeTracker:
     def _new_keyframe(self, track: Track, keypoints, descriptors, depths: Optional[torch.Tensor] = None) -> None:
         if depths is None:
             depths = torch.full((keypoints.shape[0],), float("nan"), dtype=torch.float64)
-        else:
+        elif self.conf["keep_points"]:
             self._keep_points(track, keypoints, depths)
         track.keyframe = Keyframe(keypoints, descriptors, track.rotation, track.center, depths)
         track.relative = None
@@ -162,13 +162,13 @@ class KeyframeTracker:
         self._result(track, StepStatus.HELD)
 
     def step(self, track: Track, keypoints: torch.Tensor, descriptors: torch.Tensor,
-             matched: dict[int, Optional[Matched]], compare: bool, may_split: bool) -> Optional[Track]:
+             matched: dict[int, Optional[Matched]], compare: bool) -> Optional[Track]:
         """Move ``track`` to the frame of ``keypoints (N, 2)`` and ``descriptors (N, D)``.
 
         Args:
             matched: matches against a keyframe, by its descriptors' id, shared by the tracks of one frame.
-            compare: several tracks are being compared: add this frame's evidence to ``track.support``.
-            may_split: ``track`` is the lone track: a two-view step may fork a rival reading of the motion.
+            compare: several tracks are being compared: add this frame's evidence to ``track.support``; else
+                ``track`` is the lone track, and a two-view step may fork a rival reading of the motion.
 
         Returns:
             the rival track forked off by a near-planar two-view step, else None.
@@ -197,7 +197,7 @@ class KeyframeTracker:
                 return None
         if m.parallax < c["keyframe_parallax_px" if c["scale"] == "relative" else "min_parallax_px"]:
             return self._rotation_step(track, m.rotation, rekey, keypoints, descriptors)
-        return self._essential_step(track, m, keypoints, descriptors, may_split)
+        return self._essential_step(track, m, keypoints, descriptors, may_split=not compare)
 
     def _set_pose(self, track: Track, rotation: torch.Tensor, translation: torch.Tensor) -> None:
         """Pose from the motion relative to the keyframe, ``X_new = R X_kf + t``."""

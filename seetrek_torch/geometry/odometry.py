@@ -59,6 +59,7 @@ class Odometry:
         "split_min_frames": 3,
         "split_margin": 0.05,
         "seed": 0,
+        "keep_points": False,
     }
 
     def __init__(self, intrinsics: torch.Tensor, **conf: Any) -> None:
@@ -77,9 +78,9 @@ class Odometry:
     def update(self, keypoints: torch.Tensor, descriptors: torch.Tensor) -> Pose:
         """The pose of the next frame, from its ``keypoints (N, 2)`` in pixels and ``descriptors (N, D)``."""
         matched: dict[int, Optional[Matched]] = {}
-        compare, may_split = len(self._tracks) > 1, len(self._tracks) == 1
+        compare = len(self._tracks) > 1
         for track in self._tracks:
-            fork = self._tracker.step(track, keypoints, descriptors, matched, compare, may_split)
+            fork = self._tracker.step(track, keypoints, descriptors, matched, compare)
             if fork is not None:
                 self._forks.append(fork)
         if self._forks:
@@ -104,7 +105,8 @@ class Odometry:
         return torch.stack(rotations), torch.stack(centers), torch.tensor([int(s) for s in status], dtype=torch.int8)
 
     def points(self) -> list[tuple[int, torch.Tensor]]:
-        """The triangulated points of the kept reading: ``(frame, (P, 3) float32 world points)`` per keyframe.
+        """The triangulated points of the kept reading: ``(frame, (P, 3) float32 world points)`` per keyframe
+        (none unless made with ``keep_points=True``).
 
         ``frame`` is the keyframe's place among the frames given to :meth:`update`; the points are in the
         frame and scale of :meth:`trajectory` (relative scale: they scale with the path).

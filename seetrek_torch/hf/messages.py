@@ -10,7 +10,7 @@ from typing import Any, Optional, Union
 
 from ..encoding.png import encode_png
 from ..encoding.presets import load_preset
-from ..encoding.prompt import build_prompt, object_entries
+from ..encoding.prompt import analysis_prompt
 from ..pipeline.results import SeeTrekResult
 
 __all__ = ["build_messages", "openai_messages", "prompt_text"]
@@ -21,9 +21,7 @@ def prompt_text(result: Any, preset: dict, question: Optional[str]) -> str:
     if question is None:
         return result.prompt
     if isinstance(result, SeeTrekResult):
-        analysis = result.analysis
-        objects = object_entries(analysis.objects, analysis.positions, analysis.units)
-        return build_prompt(result.points, result.keyframe_indices.tolist(), question, preset, objects, analysis.units)
+        return analysis_prompt(result.analysis, result.points, result.keyframe_indices.tolist(), question, preset)
     return question  # a plain-frames fallback has no spatial sentences to keep
 
 

@@ -48,7 +48,7 @@ class CameraTracker:
         self.size = odometry_size(height, width, config.odometry_width)
         self.features = features if features is not None else BinaryFeatures(max_keypoints=config.max_features)
         scaled = scale_intrinsics(self.intrinsics, self.size[1] / width, self.size[0] / height)
-        self.odometry = Odometry(scaled, scale=config.scale)
+        self.odometry = Odometry(scaled, scale=config.scale, keep_points=config.objects)
         self.appearance = (FrameFeatures((width / self.size[1], height / self.size[0])) if config.objects
                            else None)
 
@@ -74,9 +74,14 @@ class CameraTracker:
         return rotations.float(), centers.float(), status
 
 
-def _sampled_chunks(source, config: SeeTrekConfig, grey_size: tuple[int, int], progress):
-    """(indices, RGB, grey) of every ``config.interval``-th frame in chunks, advancing ``progress`` by source frames."""
-    for chunk_indices, frames, grey in source.iter_sampled_with_grey(config.interval, grey_size, config.chunk_size):
+def _sampled_chunks(source, config: SeeTrekConfig, grey_size: Optional[tuple[int, int]], progress):
+    """(indices, RGB, grey) of every ``config.interval``-th frame in chunks, advancing ``progress`` by source
+    frames; grey is None where ``grey_size`` is (no odometry runs)."""
+    if grey_size is None:
+        chunks = ((indices, frames, None) for indices, frames in source.iter_sampled(config.interval, config.chunk_size))
+    else:
+        chunks = source.iter_sampled_with_grey(config.interval, grey_size, config.chunk_size)
+    for chunk_indices, frames, grey in chunks:
         if progress is not None:
             progress.update(int(frames.shape[0]) * config.interval)
         yield chunk_indices, frames, grey
@@ -173,9 +178,8 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
         torch_threads(config.odometry_threads),
         (progress if progress is not None else nullcontext()),
         ThreadPoolExecutor(workers, thread_name_prefix="seetrek-detect") as detect,
-        prefetch(_sampled_chunks(source, config, tracker.size, progress), depth=2) as decoded,
-        _feature_stage(_described(decoded, tracker, timer) if tracking else _undescribed(decoded),
-                       config.feature_thread) as chunks,
+        prefetch(_sampled_chunks(source, config, tracker.size if tracking else None, progress), depth=2) as decoded,
+        _feature_stage(_described(decoded, tracker, timer) if tracking else decoded, config.feature_thread) as chunks,
     ):
         while True:
             waited, described = time.perf_counter(), timer["features"]
@@ -238,12 +242,6 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
         units="relative" if poses is None else "metres",
         timings=timer,
     )
-
-
-def _undescribed(decoded):
-    """The decoded chunks without keypoints, for an analysis whose poses are given."""
-    for chunk_indices, frames, _ in decoded:
-        yield chunk_indices, frames, None
 
 
 def _known_status(known: torch.Tensor) -> torch.Tensor:

@@ -18,7 +18,7 @@ from ..geometry.known_poses import PosesInput
 from ..geometry.features import BinaryFeatures
 from ..encoding.plots import render_bev, render_trajectory_3d
 from ..encoding.presets import load_preset
-from ..encoding.prompt import build_prompt, normalized_points, object_entries
+from ..encoding.prompt import analysis_prompt, normalized_points
 from ..encoding.resize import fit_long_side
 from .results import SeeTrekResult, VideoAnalysis
 from ..semantics.selection import select_keyframes, valid_mask
@@ -105,14 +105,13 @@ class SeeTrek(torch.nn.Module):
         all_numbers = analysis.frame_indices.tolist()
         points = normalized_points(analysis.positions, chosen, analysis.units)
         objects = analysis.objects or ()
-        entries = object_entries(analysis.objects, analysis.positions, analysis.units)
         return SeeTrekResult(
             keyframes=keyframes,
             keyframe_indices=frame_numbers,
             bev=render_bev(analysis.positions, all_numbers, chosen, size, c.bev_plane, objects),
             trajectory_3d=render_trajectory_3d(analysis.positions, all_numbers, chosen, size, objects),
             points=points,
-            prompt=build_prompt(points, frame_numbers.tolist(), question, self.preset, entries, analysis.units),
+            prompt=analysis_prompt(analysis, points, frame_numbers.tolist(), question, self.preset),
             analysis=analysis,
         )
 
