@@ -25,7 +25,6 @@ import inspect
 import json
 import os
 import platform
-import re
 import subprocess
 import sys
 import tempfile
@@ -38,6 +37,7 @@ from seetrek_torch import testing as synthetic
 from seetrek_torch.runtime.cpu import machine_record
 from seetrek_torch.distributed import LocalRayCluster, preprocess, read_records, start_local_ray
 from seetrek_torch.geometry.intrinsics import default_intrinsics
+from run_record import cpu_kind
 from sequences import cache_dir
 
 FPS = 30
@@ -65,8 +65,7 @@ def render_videos(count: int, seconds: float, size: tuple[int, int]) -> list[Pat
 
 def results_path(name: str) -> Path:
     """``benchmarks/results/<name>-<cpu>.json``: results named by the CPU they were measured on."""
-    model = re.sub(r"[^a-z0-9]+", "-", machine_record()["cpu"]["model"].lower()).strip("-")
-    return Path(__file__).resolve().parent / "results" / f"{name}-{model}.json"
+    return Path(__file__).resolve().parent / "results" / f"{name}-{cpu_kind(machine_record()['cpu']['model'])}.json"
 
 
 def run_once(engine: str, workers: int, videos: list[str], nodes: int = 0) -> dict:

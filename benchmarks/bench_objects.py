@@ -65,7 +65,7 @@ from seetrek_torch import testing as synthetic  # noqa: E402
 from seetrek_torch.geometry.alignment import similarity_alignment  # noqa: E402
 from seetrek_torch.geometry.intrinsics import default_intrinsics  # noqa: E402
 from seetrek_torch.testing.scenes import OBJECT_SCENES, ObjectScene, project_objects, room_diagonal  # noqa: E402
-from run_record import cpu_kind, parse_size, source_state, versions  # noqa: E402
+from run_record import cpu_kind, parse_size, source_state, versions, wait_for_load  # noqa: E402
 
 RESULTS = HERE / "results"
 MODES = ("paper", "objects", "objects+poses")
@@ -397,14 +397,6 @@ def _met(value: float | None, limit: float | None) -> str:
 
 # ---------------------------------------------------------------------------------------------------------------
 # Main
-
-
-def wait_for_load(limit: float, max_wait_s: float = 300.0, poll_s: float = 10.0) -> None:
-    """Wait (up to ``max_wait_s``) for a 1-minute load average of at most ``limit``: the machine may be shared."""
-    began = time.perf_counter()
-    while os.getloadavg()[0] > limit and time.perf_counter() - began < max_wait_s:
-        print(f"load average {os.getloadavg()[0]:.2f} > {limit}: waiting", file=sys.stderr)
-        time.sleep(poll_s)
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:

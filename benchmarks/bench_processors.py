@@ -42,7 +42,6 @@ import gc
 import json
 import logging
 import os
-import platform
 import statistics
 import sys
 import time
@@ -62,7 +61,7 @@ from seetrek_torch import SeeTrek  # noqa: E402
 from seetrek_torch.encoding.presets import config_from_preset  # noqa: E402
 from seetrek_torch.hf import SeeTrekProcessor  # noqa: E402
 from seetrek_torch.runtime.cpu import machine_record  # noqa: E402
-from run_record import cpu_kind, source_state  # noqa: E402
+from run_record import cpu_kind, source_state, versions, wait_for_load  # noqa: E402
 
 DEFAULT_VIDEO = ROOT / "examples" / "data" / "room.mp4"
 QUESTION = "How many chairs are in the room?"
@@ -280,28 +279,6 @@ def _median(values: list[float]) -> float:
 # Machine and report
 
 
-def wait_for_load(max_wait_s: float = LOAD_WAIT_S) -> tuple[tuple[float, ...], float]:
-    """Wait (up to ``max_wait_s``) for a 1-minute load average of at most LOAD_LIMIT; the load then and the seconds
-    waited."""
-    began = time.perf_counter()
-    load = os.getloadavg()
-    while load[0] > LOAD_LIMIT and time.perf_counter() - began < max_wait_s:
-        print(f"load average {load[0]:.2f} > {LOAD_LIMIT}: waiting", file=sys.stderr)
-        time.sleep(LOAD_POLL_S)
-        load = os.getloadavg()
-    return load, round(time.perf_counter() - began, 1)
-
-
-def versions() -> dict[str, str]:
-    found = {"python": platform.python_version()}
-    for name in ("torch", "torchvision", "transformers", "tokenizers", "pillow", "numpy"):
-        try:
-            found[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            found[name] = "missing"
-    return found
-
-
 def frames_as(preset: dict[str, Any]) -> str:
     kind = preset.get("frames_as", "images")
     repeat = preset.get("frames_per_keyframe", 1)
@@ -382,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
     machine = machine_record()
     kind = cpu_kind(machine["cpu"]["model"])
     args.json = args.json or HERE / "results" / f"processors-{kind}.json"
-    load_start, waited = wait_for_load(args.max_wait)
+    load_start, waited = wait_for_load(LOAD_LIMIT, args.max_wait, LOAD_POLL_S)
     source_start = source_state(["tests/tiny_hf.py", "transforms"])
     print(f"load average {load_start[0]:.2f} at the start (waited {waited:.0f} s); encoding {args.video.name}",
           file=sys.stderr)
@@ -442,7 +419,7 @@ def main(argv: list[str] | None = None) -> int:
         "settings": {"runs": args.runs, "warmup": 1, "threads": args.threads, "families": args.families,
                      "video": str(args.video.relative_to(ROOT) if args.video.is_relative_to(ROOT) else args.video),
                      "question": args.question},
-        "environment": {**versions(), "machine_record": machine, "cpu_kind": kind,
+        "environment": {**versions(("torch", "torchvision", "transformers", "tokenizers", "pillow", "numpy")), "machine_record": machine, "cpu_kind": kind,
                         "load_average_start": list(load_start), "load_average_end": list(load_end),
                         "load_wait_s": waited, "source_start": source_start, "source_end": source_end},
         "encoding": encoding,

@@ -8,13 +8,15 @@ import os
 import platform
 import re
 import subprocess
+import sys
+import time
 from importlib import metadata
 from pathlib import Path
 from typing import Sequence
 
 ROOT = Path(__file__).resolve().parent.parent
 
-__all__ = ["cpu_kind", "source_state", "versions", "parse_size"]
+__all__ = ["cpu_kind", "source_state", "versions", "parse_size", "wait_for_load"]
 
 
 def cpu_kind(model: str) -> str:
@@ -73,3 +75,15 @@ def parse_size(text: str) -> tuple[int, int]:
     if width < 64 or height < 64 or width % 2 or height % 2:
         raise argparse.ArgumentTypeError(f"size must be even and at least 64x64, got {text!r}")
     return height, width
+
+
+def wait_for_load(limit: float, max_wait_s: float = 300.0, poll_s: float = 10.0) -> tuple[tuple[float, ...], float]:
+    """Wait (up to ``max_wait_s``) for a 1-minute load average of at most ``limit``: the machine may be shared.
+    Returns the load averages then and the seconds waited."""
+    began = time.perf_counter()
+    load = os.getloadavg()
+    while load[0] > limit and time.perf_counter() - began < max_wait_s:
+        print(f"load average {load[0]:.2f} > {limit}: waiting", file=sys.stderr)
+        time.sleep(poll_s)
+        load = os.getloadavg()
+    return load, round(time.perf_counter() - began, 1)
