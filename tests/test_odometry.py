@@ -324,7 +324,8 @@ def test_still_camera_with_an_object_moving_in_front_stays_put():
     descriptors = torch.where(torch.rand(400, 256, generator=g) < 0.5, 1.0, -1.0)
     noise = torch.Generator().manual_seed(5)
     for still_share, moves in ((0.2, False), (1.01, True)):  # 1.01: the rule off, the camera "moves"
-        odometry = Odometry(FLOOR_K, still_share=still_share)
+        # the rule for no motion at all off too: this is the rotation's rule alone
+        odometry = Odometry(FLOOR_K, still_share=still_share, unmoved_share=1.01)
         for step in range(12):
             points = torch.cat([background, thing + torch.tensor([0.01 * step, 0.0, -0.04 * step],
                                                                 dtype=torch.float64)])
@@ -335,3 +336,52 @@ def test_still_camera_with_an_object_moving_in_front_stays_put():
         assert (center.norm() > 0) == moves, (still_share, center)
         if not moves:
             assert rotation_angle_deg(rotation) < 0.5 and status == StepStatus.ROTATION
+
+
+def test_still_camera_behind_a_large_object_stays_put_and_unturned():
+    """A still camera whose scene holds only a sixth of the matches, below ``still_share``, while an object
+    close by is brought nearer: no motion at all fits that sixth (``unmoved_share``), so the pose stays
+    exactly where it was, unturned; with the rule off the object's matches make a translation."""
+    g = torch.Generator().manual_seed(7)
+    background = torch.cat([torch.rand(40, 2, generator=g, dtype=torch.float64) * 6 - 3,
+                            torch.full((40, 1), 6.0, dtype=torch.float64)], 1)
+    thing = torch.cat([torch.rand(200, 2, generator=g, dtype=torch.float64) * 0.8 - 0.4,
+                       1.5 + torch.rand(200, 1, generator=g, dtype=torch.float64) * 0.3], 1)
+    descriptors = torch.where(torch.rand(240, 256, generator=g) < 0.5, 1.0, -1.0)
+    noise = torch.Generator().manual_seed(8)
+    for unmoved_share, spread, moves in ((0.1, 0.2, False), (1.01, 0.2, True), (0.1, 1.01, True)):
+        odometry = Odometry(FLOOR_K, unmoved_share=unmoved_share, unmoved_spread=spread)  # 1.01: rule off
+        statuses = []
+        for step in range(12):
+            points = torch.cat([background, thing + torch.tensor([0.01 * step, 0.0, -0.04 * step],
+                                                                dtype=torch.float64)])
+            pixels = points @ FLOOR_K.T
+            pixels = pixels[:, :2] / pixels[:, 2:] + torch.randn(240, 2, generator=noise, dtype=torch.float64) * 0.2
+            rotation, center, status = odometry.update(pixels.float(), descriptors)
+            statuses.append(status)
+        assert torch.isfinite(center).all()
+        assert (center.norm() > 0) == moves, (unmoved_share, spread, center)
+        if not moves:
+            assert torch.equal(rotation, torch.eye(3, dtype=rotation.dtype)), rotation
+            assert StepStatus.TRACKED not in statuses
+
+
+def test_a_still_overlay_does_not_stop_a_moving_camera():
+    """A sixth of the matches on a burned-in caption (fixed pixels in a corner) while the camera walks sideways:
+    no motion fits the caption, but it spreads over too few of the view's cells to be the scene."""
+    g = torch.Generator().manual_seed(9)
+    scene = torch.cat([torch.rand(200, 2, generator=g, dtype=torch.float64) * 4 - 2,
+                       3 + torch.rand(200, 1, generator=g, dtype=torch.float64) * 3], 1)
+    caption = torch.cat([20 + torch.rand(40, 1, generator=g, dtype=torch.float64) * 150,
+                         445 + torch.rand(40, 1, generator=g, dtype=torch.float64) * 25], 1)
+    descriptors = torch.where(torch.rand(240, 256, generator=g) < 0.5, 1.0, -1.0)
+    noise = torch.Generator().manual_seed(10)
+    odometry = Odometry(FLOOR_K)
+    for step in range(12):
+        seen = scene - torch.tensor([0.03 * step, 0.0, 0.0], dtype=torch.float64)  # the camera moves +x
+        pixels = seen @ FLOOR_K.T
+        pixels = torch.cat([pixels[:, :2] / pixels[:, 2:], caption])
+        pixels = pixels + torch.randn(240, 2, generator=noise, dtype=torch.float64) * 0.2
+        _, center, _ = odometry.update(pixels.float(), descriptors)
+    assert torch.isfinite(center).all() and center.norm() > 0, center
+    assert angle_between_deg(center, torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)) < 10, center

@@ -14,7 +14,9 @@ from typing import Any, Optional
 import torch
 import torch.nn.functional as F
 
-from .epipolar import essential_ransac, nearest_rotation, pose_from_essential, rotation_ransac, triangulate_depths
+from .epipolar import (
+    essential_ransac, nearest_rotation, pose_from_essential, rotation_ransac, rotation_residual_px, triangulate_depths,
+)
 from .matching import match_features
 from .pose_refinement import refine_pnp, refine_pose, sampson_inliers, sampson_score
 
@@ -67,8 +69,10 @@ class Track:
 @dataclass
 class Matched:
     """A frame matched against a keyframe: index pairs (P, 2), unit bearings (P, 3) in both, the best
-    pure rotation (3, 3), the median misfit of that rotation in pixels (the parallax) and how many
-    matches it fits within ``ransac_threshold_px`` (the still part of the view)."""
+    pure rotation (3, 3), the median misfit of that rotation in pixels (the parallax), how many
+    matches it fits within ``ransac_threshold_px`` (the still part of the view); how many no
+    motion at all fits that closely (the part that did not move in the image), and the share of the
+    view's grid cells holding matches that hold one of those (how far that part spreads)."""
 
     pairs: torch.Tensor
     b1: torch.Tensor
@@ -76,6 +80,18 @@ class Matched:
     rotation: torch.Tensor
     parallax: float
     still: int
+    unmoved: int
+    unmoved_spread: float
+
+
+def _spread(points: torch.Tensor, chosen: torch.Tensor, grid: int = 8) -> float:
+    """Of the cells of a ``grid`` x ``grid`` partition of the extent of ``points (P, 2)`` that hold any of
+    them, the share that hold a ``chosen (P,)`` one."""
+    low = points.min(0).values
+    span = (points.max(0).values - low).clamp_min(1e-9)
+    cells = ((points - low) / span * grid).long().clamp(max=grid - 1)
+    ids = cells[:, 0] * grid + cells[:, 1]
+    return ids[chosen].unique().numel() / ids.unique().numel()
 
 
 class KeyframeTracker:
@@ -94,6 +110,13 @@ class KeyframeTracker:
       that translation on. On real clips such views had 25-35% of their matches that close; on rendered
       hand-held walks, whose distant points fit a rotation best, at most 15% (``bench_odometry.py
       --real``, ``benchmarks/NOTES.md`` entry 38);
+    - before that rule, a moved view of which no motion at all fits at least ``unmoved_share`` of the
+      matches (and ``min_inliers``), spread over at least ``unmoved_spread`` of the view's grid cells
+      that hold matches, is a still camera behind a large moving object: the pose holds exactly. The
+      sampled rotations can all follow the object and miss the background, and a sixth of the matches
+      can be all the background has. On real clips of a still camera such views had 17-38% of their
+      matches unmoved, spread over 26-54% of the cells; on rendered walks at most 2.4% and 5%, and a
+      caption burned into a corner spreads over about 4% (NOTES.md entry 40);
     - else, if a pure rotation explains the matches, only the rotation is taken and the centre holds,
       so a static camera or a pan does not drift. "Explains" means a median misfit below
       ``keyframe_parallax_px`` with ``scale="relative"``, where the two-view pose seeds the depths of
@@ -130,7 +153,9 @@ class KeyframeTracker:
             b1, b2, self._focal, c["ransac_threshold_px"], c["rotation_hypotheses"], self._generator
         )
         still = int((residual < c["ransac_threshold_px"]).sum())
-        return Matched(pairs, b1, b2, rotation, float(residual.median()), still)
+        unmoved = rotation_residual_px(torch.eye(3, dtype=torch.float64), b1, b2, self._focal) < c["ransac_threshold_px"]
+        return Matched(pairs, b1, b2, rotation, float(residual.median()), still, int(unmoved.sum()),
+                       _spread(kf.keypoints[pairs[:, 0]], unmoved))
 
     def _new_keyframe(self, track: Track, keypoints, descriptors, depths: Optional[torch.Tensor] = None) -> None:
         if depths is None:
@@ -188,6 +213,9 @@ class KeyframeTracker:
         kf.matches = kf.matches or m.pairs.shape[0]
         thinned = m.pairs.shape[0] < c["rekey_fraction"] * kf.matches
         moved = m.parallax >= c["keyframe_parallax_px"]
+        if (moved and m.unmoved >= max(c["min_inliers"], c["unmoved_share"] * m.pairs.shape[0])
+                and m.unmoved_spread >= c["unmoved_spread"]):
+            return self._rotation_step(track, torch.eye(3, dtype=torch.float64), thinned, keypoints, descriptors)
         if moved and m.still >= max(c["min_inliers"], c["still_share"] * m.pairs.shape[0]):
             return self._rotation_step(track, m.rotation, thinned, keypoints, descriptors)
         rekey = moved or thinned

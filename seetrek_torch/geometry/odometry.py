@@ -40,6 +40,8 @@ class Odometry:
         "min_parallax_px": 1.0,
         "keyframe_parallax_px": 4.0,
         "still_share": 0.2,
+        "unmoved_share": 0.1,
+        "unmoved_spread": 0.2,
         "rekey_fraction": 0.5,
         "ransac_threshold_px": 0.5,
         "ransac_batch": 16,
