@@ -31,17 +31,20 @@ def intrinsics(height: int = HEIGHT, width: int = WIDTH) -> torch.Tensor:
     return torch.tensor([[focal, 0.0, width / 2], [0.0, focal, height / 2], [0.0, 0.0, 1.0]])
 
 
-def test_render_is_deterministic_and_independent_of_chunking():
+def test_render_is_deterministic_and_independent_of_chunking_and_threads():
+    """The same frames for any chunk size and any number of torch threads: a benchmark's cached render must
+    not depend on how the process that made it was set up (a grey level in a few pixels sent an H.264
+    encode, and the odometry on it, elsewhere). The renderer's products are elementwise in a fixed order."""
     rotations, centers = smooth_path(6)
     first = render_room(rotations, centers, intrinsics(), (HEIGHT, WIDTH), chunk_size=1)
-    second = render_room(rotations, centers, intrinsics(), (HEIGHT, WIDTH), chunk_size=4)
     assert first.dtype == torch.uint8 and first.shape == (6, 3, HEIGHT, WIDTH)
-    assert torch.equal(first, render_room(rotations, centers, intrinsics(), (HEIGHT, WIDTH), chunk_size=1))
-    # Batched float products may round differently with the batch's size and the CPU's vector width
-    # (AVX2-only EPYC: one grey level on 0.0009% of pixels); a level on 0.01% is far below what any test
-    # or benchmark reading the renders could see, and a chunking bug would move whole regions.
-    difference = (first.int() - second.int()).abs()
-    assert difference.max() <= 1 and (difference > 0).float().mean() <= 1e-4
+    assert torch.equal(first, render_room(rotations, centers, intrinsics(), (HEIGHT, WIDTH), chunk_size=4))
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1 if threads > 1 else 2)
+        assert torch.equal(first, render_room(rotations, centers, intrinsics(), (HEIGHT, WIDTH), chunk_size=4))
+    finally:
+        torch.set_num_threads(threads)
     assert first.float().std() > 20  # textured, not flat
 
 

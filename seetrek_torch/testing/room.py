@@ -448,10 +448,19 @@ def render_room(
     return frames
 
 
+def _times(matrices: Tensor, vectors: Tensor) -> Tensor:
+    """``matrices (..., 3, 3) @ vectors (..., 3, P)`` as three products and two sums in a fixed order: a
+    matrix product's rounding depends on how its kernel splits the work (the number of threads, the CPU),
+    and a grey level of difference in a few pixels sends an H.264 encode and the odometry elsewhere."""
+    columns = matrices.unsqueeze(-1)  # (..., 3, 3, 1)
+    rows = vectors.unsqueeze(-3)  # (..., 1, 3, P)
+    return columns[..., 0, :] * rows[..., 0, :] + columns[..., 1, :] * rows[..., 1, :] + columns[..., 2, :] * rows[..., 2, :]
+
+
 def _cast(rotations: Tensor, centers: Tensor, rays: Tensor, posters: tuple[Poster, ...],
           boards: tuple[Board, ...]) -> Tensor:
     """Colours ``(3, B, P)`` seen along camera rays ``(3, P)`` from cameras ``(B, 3, 3)``, ``(B, 3)``."""
-    directions = rotations @ rays  # (B, 3, P) in world coordinates
+    directions = _times(rotations, rays)  # (B, 3, P) in world coordinates
     inverse = directions.reciprocal()
     to_max = (torch.tensor(ROOM_MAX) - centers)[..., None]
     to_min = (torch.tensor(ROOM_MIN) - centers)[..., None]
@@ -509,8 +518,9 @@ def _hit_boards(directions: Tensor, centers: Tensor, distance: Tensor,
     for index, item in enumerate(boards):
         axes = item.axes()  # right, down, forward
         half_w, half_h = item.width / 2 + item.frame, item.height / 2 + item.frame
-        along = axes @ directions  # (B, 3, P): the rays in the board's axes
-        offset = (centers - torch.tensor(item.center)) @ axes.T  # (B, 3): the origins in the board's axes
+        along = _times(axes, directions)  # (B, 3, P): the rays in the board's axes
+        origins = (centers - torch.tensor(item.center))[..., None]
+        offset = _times(axes, origins)[..., 0]  # (B, 3): the origins in the board's axes
         t = -offset[:, 2:] / along[:, 2]  # where each ray meets the board's plane
         u = offset[:, 0:1] + t * along[:, 0]
         v = offset[:, 1:2] + t * along[:, 1]
