@@ -341,7 +341,7 @@ def test_still_camera_with_an_object_moving_in_front_stays_put():
 def test_still_camera_behind_a_large_object_stays_put_and_unturned():
     """A still camera whose scene holds only a sixth of the matches, below ``still_share``, while an object
     close by is brought nearer: no motion at all fits that sixth (``unmoved_share``), so the pose stays
-    exactly where it was, unturned; with the rule off the object's matches make a translation."""
+    at the keyframe's, unturned; with the rule off the object's matches make a translation."""
     g = torch.Generator().manual_seed(7)
     background = torch.cat([torch.rand(40, 2, generator=g, dtype=torch.float64) * 6 - 3,
                             torch.full((40, 1), 6.0, dtype=torch.float64)], 1)
@@ -362,7 +362,7 @@ def test_still_camera_behind_a_large_object_stays_put_and_unturned():
         assert torch.isfinite(center).all()
         assert (center.norm() > 0) == moves, (unmoved_share, spread, center)
         if not moves:
-            assert torch.equal(rotation, torch.eye(3, dtype=rotation.dtype)), rotation
+            assert rotation_angle_deg(rotation) < 1e-6, rotation  # the keyframe's (the first frame's) pose
             assert StepStatus.TRACKED not in statuses
 
 

@@ -41,8 +41,9 @@ def test_render_is_deterministic_and_independent_of_chunking_and_threads():
     assert torch.equal(first, render_room(rotations, centers, intrinsics(), (HEIGHT, WIDTH), chunk_size=4))
     threads = torch.get_num_threads()
     try:
-        torch.set_num_threads(1 if threads > 1 else 2)
-        assert torch.equal(first, render_room(rotations, centers, intrinsics(), (HEIGHT, WIDTH), chunk_size=4))
+        for count in (1, 2):  # in chunks of two, a batched matrix product rounded the second frame by thread count
+            torch.set_num_threads(count)
+            assert torch.equal(first, render_room(rotations, centers, intrinsics(), (HEIGHT, WIDTH), chunk_size=2))
     finally:
         torch.set_num_threads(threads)
     assert first.float().std() > 20  # textured, not flat

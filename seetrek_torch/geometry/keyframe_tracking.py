@@ -72,7 +72,7 @@ class Matched:
     pure rotation (3, 3), the median misfit of that rotation in pixels (the parallax), how many
     matches it fits within ``ransac_threshold_px`` (the still part of the view); how many no
     motion at all fits that closely (the part that did not move in the image), and the share of the
-    view's grid cells holding matches that hold one of those (how far that part spreads)."""
+    occupied cells of an 8x8 grid over the matches' extent that hold one of those (how far it spreads)."""
 
     pairs: torch.Tensor
     b1: torch.Tensor
@@ -84,9 +84,13 @@ class Matched:
     unmoved_spread: float
 
 
+_NO_ROTATION = torch.eye(3, dtype=torch.float64)
+
+
 def _spread(points: torch.Tensor, chosen: torch.Tensor, grid: int = 8) -> float:
     """Of the cells of a ``grid`` x ``grid`` partition of the extent of ``points (P, 2)`` that hold any of
     them, the share that hold a ``chosen (P,)`` one."""
+    points = points.double()
     low = points.min(0).values
     span = (points.max(0).values - low).clamp_min(1e-9)
     cells = ((points - low) / span * grid).long().clamp(max=grid - 1)
@@ -97,26 +101,28 @@ def _spread(points: torch.Tensor, chosen: torch.Tensor, grid: int = 8) -> float:
 class KeyframeTracker:
     """Moves a :class:`Track` from frame to frame against its keyframe.
 
-    Each frame is matched against the track's keyframe:
+    Each frame is matched against the track's keyframe, and the rules below are tried in this order:
 
+    - a view that moved by more than the keyframe parallax, of which no motion at all fits at least
+      ``unmoved_share`` of the matches within ``ransac_threshold_px`` (and ``min_inliers`` of them), spread
+      over at least ``unmoved_spread`` of the occupied cells of an 8x8 grid over the matches' extent, is a
+      still camera behind a large moving object: the pose returns to the keyframe's, and the keyframe with
+      its depths stays unless the matches to it ran low. The sampled rotations can all follow the object
+      and miss the background, and a sixth of the matches can be all the background has. On real clips
+      of a still camera such views had 17-38% of their matches unmoved, spread over 26-54% of the cells;
+      on rendered walks at most 2.4% and 5%, and a caption burned into a corner about 4% of the cells
+      (NOTES.md entry 40). A still region that spans the view (a vehicle's dashboard, a banner across the
+      frame) would pass too;
+    - a moved view of which a pure rotation still fits at least ``still_share`` of the matches (and
+      ``min_inliers``) is a still camera turning with something moving in front of it (a hand with an
+      object): only the rotation is taken, and the keyframe with its depths stays unless the matches to
+      it ran low. Otherwise the moving part's matches would make a translation, and the depths
+      triangulated from it would carry that translation on. On real clips such views had 25-35% of their
+      matches that close; on rendered hand-held walks, whose distant points fit a rotation best, at most
+      15% (``bench_odometry.py --real``, ``benchmarks/NOTES.md`` entry 38);
     - if the keyframe has points of known depth, the pose comes from them (robust Gauss-Newton PnP,
       started from the last pose and from no motion, the better kept); they fix the scale and
       resolve the rotation/translation ambiguity of near-planar views;
-    - a view that moved by more than the keyframe parallax, but of which a pure rotation still fits at
-      least ``still_share`` of the matches within ``ransac_threshold_px`` (and ``min_inliers`` of them), is
-      a still camera with something moving in front of it (a hand with an object): only the rotation is
-      taken, and the keyframe with its depths stays unless the matches to it ran low. Otherwise the
-      moving part's matches would make a translation, and the depths triangulated from it would carry
-      that translation on. On real clips such views had 25-35% of their matches that close; on rendered
-      hand-held walks, whose distant points fit a rotation best, at most 15% (``bench_odometry.py
-      --real``, ``benchmarks/NOTES.md`` entry 38);
-    - before that rule, a moved view of which no motion at all fits at least ``unmoved_share`` of the
-      matches (and ``min_inliers``), spread over at least ``unmoved_spread`` of the view's grid cells
-      that hold matches, is a still camera behind a large moving object: the pose holds exactly. The
-      sampled rotations can all follow the object and miss the background, and a sixth of the matches
-      can be all the background has. On real clips of a still camera such views had 17-38% of their
-      matches unmoved, spread over 26-54% of the cells; on rendered walks at most 2.4% and 5%, and a
-      caption burned into a corner spreads over about 4% (NOTES.md entry 40);
     - else, if a pure rotation explains the matches, only the rotation is taken and the centre holds,
       so a static camera or a pan does not drift. "Explains" means a median misfit below
       ``keyframe_parallax_px`` with ``scale="relative"``, where the two-view pose seeds the depths of
@@ -153,7 +159,7 @@ class KeyframeTracker:
             b1, b2, self._focal, c["ransac_threshold_px"], c["rotation_hypotheses"], self._generator
         )
         still = int((residual < c["ransac_threshold_px"]).sum())
-        unmoved = rotation_residual_px(torch.eye(3, dtype=torch.float64), b1, b2, self._focal) < c["ransac_threshold_px"]
+        unmoved = rotation_residual_px(_NO_ROTATION, b1, b2, self._focal) < c["ransac_threshold_px"]
         return Matched(pairs, b1, b2, rotation, float(residual.median()), still, int(unmoved.sum()),
                        _spread(kf.keypoints[pairs[:, 0]], unmoved))
 
@@ -215,7 +221,7 @@ class KeyframeTracker:
         moved = m.parallax >= c["keyframe_parallax_px"]
         if (moved and m.unmoved >= max(c["min_inliers"], c["unmoved_share"] * m.pairs.shape[0])
                 and m.unmoved_spread >= c["unmoved_spread"]):
-            return self._rotation_step(track, torch.eye(3, dtype=torch.float64), thinned, keypoints, descriptors)
+            return self._rotation_step(track, _NO_ROTATION, thinned, keypoints, descriptors)
         if moved and m.still >= max(c["min_inliers"], c["still_share"] * m.pairs.shape[0]):
             return self._rotation_step(track, m.rotation, thinned, keypoints, descriptors)
         rekey = moved or thinned

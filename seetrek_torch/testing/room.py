@@ -439,7 +439,7 @@ def render_room(
         raise InputError(f"render_room: every camera centre must lie strictly inside {ROOM_MIN}..{ROOM_MAX}")
     rows, columns = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
     pixels = torch.stack([columns.flatten(), rows.flatten(), torch.ones(height * width, dtype=torch.long)])
-    rays = (torch.linalg.inv(intrinsics.double()) @ pixels.double()).float()  # (3, H*W) in camera coordinates
+    rays = _times(torch.linalg.inv(intrinsics.double()), pixels.double()).float()  # (3, H*W) in camera coordinates
     frames = torch.empty(rotations.shape[0], 3, height, width, dtype=torch.uint8)
     for start in range(0, rotations.shape[0], chunk_size):
         stop = min(start + chunk_size, rotations.shape[0])
