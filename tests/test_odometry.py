@@ -312,54 +312,51 @@ def test_trajectory_is_what_update_returned_without_a_split(features):
     assert status.tolist() == [int(p[2]) for p in returned]
 
 
+def _object_brought_nearer(scene_points: int, object_points: int, seed: int, **conf):
+    """A still camera over a scene 6 m away while an object 1.5-1.8 m away is brought nearer over 12 frames.
+
+    Returns:
+        the last rotation (3, 3), centre (3,) and the 12 statuses.
+    """
+    g = torch.Generator().manual_seed(seed)
+    background = torch.cat([torch.rand(scene_points, 2, generator=g, dtype=torch.float64) * 6 - 3,
+                            torch.full((scene_points, 1), 6.0, dtype=torch.float64)], 1)
+    thing = torch.cat([torch.rand(object_points, 2, generator=g, dtype=torch.float64) * 0.8 - 0.4,
+                       1.5 + torch.rand(object_points, 1, generator=g, dtype=torch.float64) * 0.3], 1)
+    count = scene_points + object_points
+    descriptors = torch.where(torch.rand(count, 256, generator=g) < 0.5, 1.0, -1.0)
+    noise = torch.Generator().manual_seed(seed + 1)
+    odometry, statuses = Odometry(FLOOR_K, **conf), []
+    for step in range(12):
+        points = torch.cat([background, thing + torch.tensor([0.01 * step, 0.0, -0.04 * step], dtype=torch.float64)])
+        pixels = points @ FLOOR_K.T
+        pixels = pixels[:, :2] / pixels[:, 2:] + torch.randn(count, 2, generator=noise, dtype=torch.float64) * 0.2
+        rotation, center, status = odometry.update(pixels.float(), descriptors)
+        statuses.append(status)
+    assert torch.isfinite(center).all()
+    return rotation, center, statuses
+
+
 def test_still_camera_with_an_object_moving_in_front_stays_put():
     """A still camera over a scene (40% of the matches) while an object close by (60%) is brought nearer: the
     object's matches alone would make a translation; the still part keeps the centre where it is. (An object
     moving across the view instead looks like a turn of the camera, which no two views can tell apart.)"""
-    g = torch.Generator().manual_seed(4)
-    background = torch.cat([torch.rand(160, 2, generator=g, dtype=torch.float64) * 6 - 3,
-                            torch.full((160, 1), 6.0, dtype=torch.float64)], 1)
-    thing = torch.cat([torch.rand(240, 2, generator=g, dtype=torch.float64) * 0.8 - 0.4,
-                       1.5 + torch.rand(240, 1, generator=g, dtype=torch.float64) * 0.3], 1)
-    descriptors = torch.where(torch.rand(400, 256, generator=g) < 0.5, 1.0, -1.0)
-    noise = torch.Generator().manual_seed(5)
     for still_share, moves in ((0.2, False), (1.01, True)):  # 1.01: the rule off, the camera "moves"
         # the rule for no motion at all off too: this is the rotation's rule alone
-        odometry = Odometry(FLOOR_K, still_share=still_share, unmoved_share=1.01)
-        for step in range(12):
-            points = torch.cat([background, thing + torch.tensor([0.01 * step, 0.0, -0.04 * step],
-                                                                dtype=torch.float64)])
-            pixels = points @ FLOOR_K.T
-            pixels = pixels[:, :2] / pixels[:, 2:] + torch.randn(400, 2, generator=noise, dtype=torch.float64) * 0.2
-            rotation, center, status = odometry.update(pixels.float(), descriptors)
-        assert torch.isfinite(center).all()
+        rotation, center, statuses = _object_brought_nearer(160, 240, 4, still_share=still_share, unmoved_share=1.01)
         assert (center.norm() > 0) == moves, (still_share, center)
         if not moves:
-            assert rotation_angle_deg(rotation) < 0.5 and status == StepStatus.ROTATION
+            assert rotation_angle_deg(rotation) < 0.5 and statuses[-1] == StepStatus.ROTATION
 
 
 def test_still_camera_behind_a_large_object_stays_put_and_unturned():
     """A still camera whose scene holds only a sixth of the matches, below ``still_share``, while an object
     close by is brought nearer: no motion at all fits that sixth (``unmoved_share``), so the pose stays
     at the keyframe's, unturned; with the rule off the object's matches make a translation."""
-    g = torch.Generator().manual_seed(7)
-    background = torch.cat([torch.rand(40, 2, generator=g, dtype=torch.float64) * 6 - 3,
-                            torch.full((40, 1), 6.0, dtype=torch.float64)], 1)
-    thing = torch.cat([torch.rand(200, 2, generator=g, dtype=torch.float64) * 0.8 - 0.4,
-                       1.5 + torch.rand(200, 1, generator=g, dtype=torch.float64) * 0.3], 1)
-    descriptors = torch.where(torch.rand(240, 256, generator=g) < 0.5, 1.0, -1.0)
-    noise = torch.Generator().manual_seed(8)
     for unmoved_share, spread, moves in ((0.1, 0.2, False), (1.01, 0.2, True), (0.1, 1.01, True)):
-        odometry = Odometry(FLOOR_K, unmoved_share=unmoved_share, unmoved_spread=spread)  # 1.01: rule off
-        statuses = []
-        for step in range(12):
-            points = torch.cat([background, thing + torch.tensor([0.01 * step, 0.0, -0.04 * step],
-                                                                dtype=torch.float64)])
-            pixels = points @ FLOOR_K.T
-            pixels = pixels[:, :2] / pixels[:, 2:] + torch.randn(240, 2, generator=noise, dtype=torch.float64) * 0.2
-            rotation, center, status = odometry.update(pixels.float(), descriptors)
-            statuses.append(status)
-        assert torch.isfinite(center).all()
+        # 1.01: that part of the rule off
+        rotation, center, statuses = _object_brought_nearer(40, 200, 7, unmoved_share=unmoved_share,
+                                                            unmoved_spread=spread)
         assert (center.norm() > 0) == moves, (unmoved_share, spread, center)
         if not moves:
             assert rotation_angle_deg(rotation) < 1e-6, rotation  # the keyframe's (the first frame's) pose
