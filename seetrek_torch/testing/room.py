@@ -439,7 +439,7 @@ def render_room(
         raise InputError(f"render_room: every camera centre must lie strictly inside {ROOM_MIN}..{ROOM_MAX}")
     rows, columns = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
     pixels = torch.stack([columns.flatten(), rows.flatten(), torch.ones(height * width, dtype=torch.long)])
-    rays = _times(torch.linalg.inv(intrinsics.double()), pixels.double()).float()  # (3, H*W) in camera coordinates
+    rays = _times(torch.linalg.inv(intrinsics.double()), pixels.double()).float()  # (3, H*W), camera coordinates
     frames = torch.empty(rotations.shape[0], 3, height, width, dtype=torch.uint8)
     for start in range(0, rotations.shape[0], chunk_size):
         stop = min(start + chunk_size, rotations.shape[0])
@@ -454,7 +454,8 @@ def _times(matrices: Tensor, vectors: Tensor) -> Tensor:
     and a grey level of difference in a few pixels sends an H.264 encode and the odometry elsewhere."""
     columns = matrices.unsqueeze(-1)  # (..., 3, 3, 1)
     rows = vectors.unsqueeze(-3)  # (..., 1, 3, P)
-    return columns[..., 0, :] * rows[..., 0, :] + columns[..., 1, :] * rows[..., 1, :] + columns[..., 2, :] * rows[..., 2, :]
+    first, second, third = (columns[..., j, :] * rows[..., j, :] for j in range(3))
+    return first + second + third
 
 
 def _cast(rotations: Tensor, centers: Tensor, rays: Tensor, posters: tuple[Poster, ...],
