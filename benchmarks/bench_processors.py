@@ -64,6 +64,7 @@ from seetrek_torch.runtime.cpu import machine_record  # noqa: E402
 from run_record import cpu_kind, source_state, versions, wait_for_load  # noqa: E402
 
 DEFAULT_VIDEO = ROOT / "examples" / "data" / "room.mp4"
+PACKAGES = ("torch", "torchvision", "transformers", "tokenizers", "pillow", "numpy")  # versions the results record
 QUESTION = "How many chairs are in the room?"
 # processor attributes that hold the vision tower's geometry: set, the processor's token counts follow the tiny model
 GEOMETRY_ATTRIBUTES = ("num_image_tokens", "image_seq_length", "image_seq_len", "patch_size")
@@ -419,7 +420,7 @@ def main(argv: list[str] | None = None) -> int:
         "settings": {"runs": args.runs, "warmup": 1, "threads": args.threads, "families": args.families,
                      "video": str(args.video.relative_to(ROOT) if args.video.is_relative_to(ROOT) else args.video),
                      "question": args.question},
-        "environment": {**versions(("torch", "torchvision", "transformers", "tokenizers", "pillow", "numpy")), "machine_record": machine, "cpu_kind": kind,
+        "environment": {**versions(PACKAGES), "machine_record": machine, "cpu_kind": kind,
                         "load_average_start": list(load_start), "load_average_end": list(load_end),
                         "load_wait_s": waited, "source_start": source_start, "source_end": source_end},
         "encoding": encoding,

@@ -69,10 +69,8 @@ class Track:
 @dataclass
 class Matched:
     """A frame matched against a keyframe: index pairs (P, 2), unit bearings (P, 3) in both, the best
-    pure rotation (3, 3), the median misfit of that rotation in pixels (the parallax), how many
-    matches it fits within ``ransac_threshold_px`` (the still part of the view); how many no
-    motion at all fits that closely (the part that did not move in the image), and the share of the
-    occupied cells of an 8x8 grid over the matches' extent that hold one of those (how far it spreads)."""
+    pure rotation (3, 3), the median misfit of that rotation in pixels (the parallax) and how many
+    matches it fits within ``ransac_threshold_px`` (the still part of the view)."""
 
     pairs: torch.Tensor
     b1: torch.Tensor
@@ -80,8 +78,6 @@ class Matched:
     rotation: torch.Tensor
     parallax: float
     still: int
-    unmoved: int
-    unmoved_spread: float
 
 
 _NO_ROTATION = torch.eye(3, dtype=torch.float64)
@@ -159,9 +155,17 @@ class KeyframeTracker:
             b1, b2, self._focal, c["ransac_threshold_px"], c["rotation_hypotheses"], self._generator
         )
         still = int((residual < c["ransac_threshold_px"]).sum())
-        unmoved = rotation_residual_px(_NO_ROTATION, b1, b2, self._focal) < c["ransac_threshold_px"]
-        return Matched(pairs, b1, b2, rotation, float(residual.median()), still, int(unmoved.sum()),
-                       _spread(kf.keypoints[pairs[:, 0]], unmoved))
+        return Matched(pairs, b1, b2, rotation, float(residual.median()), still)
+
+    def _unmoved(self, kf: Keyframe, m: Matched) -> bool:
+        """Whether no motion at all fits ``unmoved_share`` of the matches (and ``min_inliers``) within
+        ``ransac_threshold_px``, spread over ``unmoved_spread`` of the occupied cells of an 8x8 grid over the
+        matches' extent: the still background behind a moving object (class docstring)."""
+        c = self.conf
+        fits = rotation_residual_px(_NO_ROTATION, m.b1, m.b2, self._focal) < c["ransac_threshold_px"]
+        if int(fits.sum()) < max(c["min_inliers"], c["unmoved_share"] * fits.numel()):
+            return False
+        return _spread(kf.keypoints[m.pairs[:, 0]], fits) >= c["unmoved_spread"]
 
     def _new_keyframe(self, track: Track, keypoints, descriptors, depths: Optional[torch.Tensor] = None) -> None:
         if depths is None:
@@ -219,8 +223,7 @@ class KeyframeTracker:
         kf.matches = kf.matches or m.pairs.shape[0]
         thinned = m.pairs.shape[0] < c["rekey_fraction"] * kf.matches
         moved = m.parallax >= c["keyframe_parallax_px"]
-        if (moved and m.unmoved >= max(c["min_inliers"], c["unmoved_share"] * m.pairs.shape[0])
-                and m.unmoved_spread >= c["unmoved_spread"]):
+        if moved and self._unmoved(kf, m):
             return self._rotation_step(track, _NO_ROTATION, thinned, keypoints, descriptors)
         if moved and m.still >= max(c["min_inliers"], c["still_share"] * m.pairs.shape[0]):
             return self._rotation_step(track, m.rotation, thinned, keypoints, descriptors)

@@ -60,9 +60,10 @@ class CameraTracker:
         """Chain the poses of a chunk described by :meth:`describe`, in frame order."""
         for b in range(found["mask"].shape[0]):
             keep = found["mask"][b]
-            self.odometry.update(found["keypoints"][b][keep], found["descriptors"][b][keep])
+            keypoints, descriptors = found["keypoints"][b][keep], found["descriptors"][b][keep]
+            self.odometry.update(keypoints, descriptors)
             if self.appearance is not None:
-                self.appearance.add(found["keypoints"][b][keep], found["descriptors"][b][keep])
+                self.appearance.add(keypoints, descriptors)
 
     def update(self, grey: torch.Tensor) -> None:
         """Track a chunk of consecutive sampled grey frames (B, 1, h, w) at ``size``."""
@@ -78,7 +79,8 @@ def _sampled_chunks(source, config: SeeTrekConfig, grey_size: Optional[tuple[int
     """(indices, RGB, grey) of every ``config.interval``-th frame in chunks, advancing ``progress`` by source
     frames; grey is None where ``grey_size`` is (no odometry runs)."""
     if grey_size is None:
-        chunks = ((indices, frames, None) for indices, frames in source.iter_sampled(config.interval, config.chunk_size))
+        rgb = source.iter_sampled(config.interval, config.chunk_size)
+        chunks = ((indices, frames, None) for indices, frames in rgb)
     else:
         chunks = source.iter_sampled_with_grey(config.interval, grey_size, config.chunk_size)
     for chunk_indices, frames, grey in chunks:
