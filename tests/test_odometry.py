@@ -298,18 +298,44 @@ def test_near_planar_start_follows_both_motions_and_keeps_the_right_one():
             assert angle_between_deg(centers[frame], truth[frame]) < 10
 
 
-def test_trajectory_is_what_update_returned_without_a_split(features):
-    rotations, centers = synthetic.smooth_path(900)
+def run_returned(features, rotations, centers, **conf):
+    """Odometry over rendered frames: the poses update() returned, and the trajectory after the last frame."""
     k = default_intrinsics(*SIZE)
-    frames = synthetic.render_room(rotations[:40:4], centers[:40:4], k.float(), SIZE)
+    frames = synthetic.render_room(rotations, centers, k.float(), SIZE)
     found = features(grey_frames(frames, SIZE))
-    odometry = Odometry(k, rival_ratio=1.01)
+    odometry = Odometry(k, **conf)
     returned = [odometry.update(found["keypoints"][i][found["mask"][i]], found["descriptors"][i][found["mask"][i]])
                 for i in range(frames.shape[0])]
-    est_r, est_c, status = odometry.trajectory()
+    return returned, odometry.trajectory()
+
+
+def test_trajectory_is_what_update_returned_without_a_split(features):
+    rotations, centers = synthetic.smooth_path(900)
+    returned, (est_r, est_c, status) = run_returned(features, rotations[:40:4], centers[:40:4], rival_ratio=1.01)
     assert torch.equal(est_r, torch.stack([p[0] for p in returned]))
-    assert torch.equal(est_c, torch.stack([p[1] for p in returned]))
     assert status.tolist() == [int(p[2]) for p in returned]
+    first = status.tolist().index(StepStatus.TRACKED)  # only the start's held centres may move
+    assert torch.equal(est_c[first:], torch.stack([p[1] for p in returned[first:]]))
+
+
+def test_a_start_held_at_the_first_centre_is_placed_along_the_first_two_view_step(features):
+    """A camera walking sideways from rest at 2 cm a frame: below 4 px of parallax each frame kept the first
+    centre when update() returned it; the trajectory places those past 1 px along the first two-view step
+    by their parallax, near where the camera was, and changes nothing else."""
+    base_r, base_c = synthetic.static_path(1, yaw_degrees=40.0, pitch_degrees=15.0)  # a corner: not one plane
+    walk = torch.arange(8, dtype=torch.float32)[:, None] * torch.tensor([[0.02, 0.0, 0.0]])
+    returned, (est_r, est_c, status) = run_returned(features, base_r.repeat(8, 1, 1), base_c + walk)
+    first = status.tolist().index(StepStatus.TRACKED)
+    assert first >= 4, "the walk must start slower than the keyframe parallax"
+    assert all(float(p[1].abs().max()) == 0 for p in returned[:first])
+    assert torch.equal(est_c[first:], torch.stack([p[1] for p in returned[first:]]))
+    placed = [i for i in range(1, first) if float(est_c[i].norm()) > 0]
+    assert len(placed) >= first - 2, "every frame but the first, under 1 px, is placed"
+    for i in placed:
+        # the median misfit measures the baseline with noise: within 0.15 of the true share, where a held
+        # centre is off by the whole share (0.5-0.75 here)
+        assert abs(float(est_c[i].norm() / est_c[first].norm()) - i / first) < 0.15, i
+        assert angle_between_deg(est_c[i], est_c[first]) < 1e-6
 
 
 def _object_brought_nearer(scene_points: int, object_points: int, seed: int, **conf):

@@ -58,12 +58,15 @@ class Track:
     support: float = 0.0  # epipolar MSAC of its PnP poses on all matches since the tracks split
     explained: bool = False  # its points of known depth gave the pose of the last frame
     poses: list[Pose] = field(default_factory=list)
+    # the parallax of each of its last poses that a depthless keyframe held at its centre, moving: the
+    # frames a two-view step from that keyframe places along itself (KeyframeTracker); not yet settled
+    pending: list[float] = field(default_factory=list)
     frames: int = 0  # frames this reading has moved through
     # (frame, (P, 3) float32 world points) of each keyframe with triangulated depths, as it was made
     points: list[tuple[int, torch.Tensor]] = field(default_factory=list)
 
     def fork(self) -> "Track":
-        return replace(self, poses=list(self.poses), points=list(self.points))
+        return replace(self, poses=list(self.poses), points=list(self.points), pending=list(self.pending))
 
 
 @dataclass
@@ -126,7 +129,9 @@ class KeyframeTracker:
       below ``min_parallax_px`` with ``scale="unit"``, where each step stands alone;
     - else the essential matrix (5-point RANSAC, cheirality) gives the motion at unit length; with
       ``scale="relative"`` the depths it triangulates carry that scale on through the PnP steps, with
-      ``scale="unit"`` (the paper's choice) every step has it.
+      ``scale="unit"`` (the paper's choice) every step has it. The frames just before it that the
+      previous rule held at the keyframe's centre with a misfit of ``min_parallax_px`` or more (``Track.pending``,
+      kept unsettled) were moving: their centres move along this step by their misfit over its own.
 
     A frame becomes the keyframe once its parallax reaches ``keyframe_parallax_px`` or its matches
     drop below ``rekey_fraction`` of the keyframe's; its pose is then polished on the Sampson error
@@ -210,6 +215,8 @@ class KeyframeTracker:
         """
         c = self.conf
         kf, track.explained = track.keyframe, False
+        # only a rotation-only step that leaves the keyframe in place keeps the run of moving frames going
+        pending, track.pending = track.pending, []
         if kf is None:
             self._new_keyframe(track, keypoints, descriptors)
             return self._result(track, StepStatus.FIRST)
@@ -233,8 +240,11 @@ class KeyframeTracker:
             if self._pnp_step(track, m, known, rekey, keypoints, descriptors, compare):
                 return None
         if m.parallax < c["keyframe_parallax_px" if c["scale"] == "relative" else "min_parallax_px"]:
-            return self._rotation_step(track, m.rotation, rekey, keypoints, descriptors)
-        return self._essential_step(track, m, keypoints, descriptors, may_split=not compare)
+            self._rotation_step(track, m.rotation, rekey, keypoints, descriptors)
+            if not rekey and m.parallax >= c["min_parallax_px"]:
+                track.pending = pending + [m.parallax]
+            return None
+        return self._essential_step(track, m, pending, keypoints, descriptors, may_split=not compare)
 
     def _set_pose(self, track: Track, rotation: torch.Tensor, translation: torch.Tensor) -> None:
         """Pose from the motion relative to the keyframe, ``X_new = R X_kf + t``."""
@@ -313,9 +323,11 @@ class KeyframeTracker:
                     keypoints, descriptors)
         return True
 
-    def _essential_step(self, track: Track, m: Matched, keypoints, descriptors, may_split: bool) -> Optional[Track]:
+    def _essential_step(self, track: Track, m: Matched, pending: list[float], keypoints, descriptors,
+                        may_split: bool) -> Optional[Track]:
         """Two-view pose when the keyframe has no known depths (start, after a pan or a cut).
 
+        ``pending``: the parallax of each of the track's last frames held at the keyframe's centre while moving.
         A rival motion of nearly the winner's score is followed as a track of its own (class docstring).
         """
         c = self.conf
@@ -329,17 +341,18 @@ class KeyframeTracker:
         # the rival's track starts from this one as it is before the winner moves it
         forked = track.fork() if rival is not None and rival.score >= c["rival_ratio"] * fit.score else None
         start = track.center
-        if not self._two_view(track, fit, m, n1, n2, keypoints, descriptors):
+        if not self._two_view(track, fit, m, pending, n1, n2, keypoints, descriptors):
             return self._hold(track, keypoints, descriptors)
         # the polish can carry the rival into the winner's motion: then it is no other reading
-        if forked is not None and self._two_view(forked, rival, m, n1, n2, keypoints, descriptors):
+        if forked is not None and self._two_view(forked, rival, m, pending, n1, n2, keypoints, descriptors):
             cosine = F.cosine_similarity(track.center - start, forked.center - start, dim=0)
             if float(cosine) < math.cos(math.radians(c["rival_angle_deg"])):
                 return forked
         return None
 
-    def _two_view(self, track: Track, fit, m: Matched, n1, n2, keypoints, descriptors) -> bool:
-        """Rekey ``track`` on an essential fit; False when the fit is too weak or puts the points behind."""
+    def _two_view(self, track: Track, fit, m: Matched, pending: list[float], n1, n2, keypoints, descriptors) -> bool:
+        """Rekey ``track`` on an essential fit, and place its ``pending`` frames along the step; False when the
+        fit is too weak or puts the points behind."""
         c = self.conf
         if fit is None or int(fit.inliers.sum()) < c["min_inliers"]:
             return False
@@ -348,10 +361,24 @@ class KeyframeTracker:
         rotation, direction, in_front = pose_from_essential(fit.matrix, self.intrinsics, x1, x2)
         if in_front < c["min_inliers"] // 2 or not (torch.isfinite(rotation).all() and torch.isfinite(direction).all()):
             return False
+        start = track.keyframe.center
         # unit length, with either scale: carrying the last step's length over to a restart after a pan or
         # a lost track was tried and made the fast walk's ATE/spread worse (0.40 -> 0.61, NOTES.md entry 36)
         self._rekey(
             track, rotation, direction, m.pairs[inliers], m.b1[inliers], m.b2[inliers], n1[inliers],
             n2[inliers], keypoints, descriptors,
         )
+        self._place_along_step(track, start, pending, m.parallax)
         return True
+
+    @staticmethod
+    def _place_along_step(track: Track, start: torch.Tensor, pending: list[float], parallax: float) -> None:
+        """Move the centres of the ``pending`` frames before the last from ``start`` (their keyframe's centre)
+        along the last step, by their parallax over the step's ``parallax``: the parallax left after the
+        best rotation grows with the baseline, and the frames that lacked enough of it to fix the
+        translation did move (benchmarks/NOTES.md entry 43)."""
+        step = track.center - start
+        first = len(track.poses) - 1 - len(pending)
+        for index, share in enumerate(p / parallax for p in pending):
+            rotation, _, status = track.poses[first + index]
+            track.poses[first + index] = (rotation, start + share * step, status)

@@ -27,6 +27,12 @@ class Odometry:
     the other's explain, or after ``split_frames``. Meanwhile :meth:`update` returns the pose of the
     track ahead, and :meth:`trajectory` gives the kept track's poses for those frames.
 
+    A start from a keyframe without depths (the first frame, after a pan or a cut): its frames keep the
+    keyframe's centre (rotation-only steps) until the parallax reaches ``keyframe_parallax_px`` and a
+    two-view step fixes the translation. Those whose parallax had passed ``min_parallax_px`` were moving,
+    so :meth:`trajectory` places them along that step by their parallax over the step's; :meth:`update`
+    returned them where they were held.
+
     ``update(keypoints (N, 2), descriptors (N, D))`` returns the frame's rotation (3, 3) camera-to-world,
     camera centre (3,) and :class:`StepStatus`; never NaN.
     """
@@ -97,7 +103,9 @@ class Odometry:
     def trajectory(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Every frame's pose so far: rotations (M, 3, 3), centres (M, 3) float64, status (M,) int8.
 
-        While two readings of a near-planar start are followed, their frames have the leading one's poses.
+        While two readings of a near-planar start are followed, their frames have the leading one's poses;
+        moving frames held at a depthless keyframe's centre stay there until a two-view step places them
+        (class docstring).
         """
         poses = self._settled + self._leader().poses
         if not poses:
@@ -138,5 +146,8 @@ class Odometry:
             if self._split_age >= c["split_frames"] or (behind and self._split_age >= c["split_min_frames"]):
                 self._tracks = [leader]
         if len(self._tracks) == 1:
-            self._settled += self._tracks[0].poses
-            self._tracks[0].poses.clear()
+            # frames a two-view step may still place along itself stay with the track
+            track = self._tracks[0]
+            done = len(track.poses) - len(track.pending)
+            self._settled += track.poses[:done]
+            del track.poses[:done]
