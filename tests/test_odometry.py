@@ -79,16 +79,21 @@ from seetrek_torch.geometry.intrinsics import default_intrinsics  # noqa: E402
 SIZE = (480, 640)
 
 
-def run_odometry(features, rotations, centers, size=SIZE):
+def run_returned(features, rotations, centers, size=SIZE, **conf):
+    """Odometry over rendered frames: the poses update() returned, and the trajectory after the last frame."""
     k = default_intrinsics(*size)
     frames = synthetic.render_room(rotations, centers, k.float(), size)
     found = features(grey_frames(frames, size))
-    odometry = Odometry(k)
-    poses = [odometry.update(found["keypoints"][i][found["mask"][i]], found["descriptors"][i][found["mask"][i]])
-             for i in range(frames.shape[0])]
-    est_r = torch.stack([p[0] for p in poses])
-    est_c = torch.stack([p[1] for p in poses])
-    return est_r, est_c, [p[2] for p in poses]
+    odometry = Odometry(k, **conf)
+    returned = [odometry.update(found["keypoints"][i][found["mask"][i]], found["descriptors"][i][found["mask"][i]])
+                for i in range(frames.shape[0])]
+    return returned, odometry.trajectory()
+
+
+def run_odometry(features, rotations, centers, size=SIZE):
+    """The rotations (M, 3, 3), centres (M, 3) and statuses update() returned over rendered frames."""
+    returned, _ = run_returned(features, rotations, centers, size)
+    return torch.stack([p[0] for p in returned]), torch.stack([p[1] for p in returned]), [p[2] for p in returned]
 
 
 def step_errors(gt_r, gt_c, est_r, est_c):
@@ -298,24 +303,16 @@ def test_near_planar_start_follows_both_motions_and_keeps_the_right_one():
             assert angle_between_deg(centers[frame], truth[frame]) < 10
 
 
-def run_returned(features, rotations, centers, **conf):
-    """Odometry over rendered frames: the poses update() returned, and the trajectory after the last frame."""
-    k = default_intrinsics(*SIZE)
-    frames = synthetic.render_room(rotations, centers, k.float(), SIZE)
-    found = features(grey_frames(frames, SIZE))
-    odometry = Odometry(k, **conf)
-    returned = [odometry.update(found["keypoints"][i][found["mask"][i]], found["descriptors"][i][found["mask"][i]])
-                for i in range(frames.shape[0])]
-    return returned, odometry.trajectory()
-
-
 def test_trajectory_is_what_update_returned_without_a_split(features):
     rotations, centers = synthetic.smooth_path(900)
     returned, (est_r, est_c, status) = run_returned(features, rotations[:40:4], centers[:40:4], rival_ratio=1.01)
     assert torch.equal(est_r, torch.stack([p[0] for p in returned]))
     assert status.tolist() == [int(p[2]) for p in returned]
-    first = status.tolist().index(StepStatus.TRACKED)  # only the start's held centres may move
+    first = status.tolist().index(StepStatus.TRACKED)
     assert torch.equal(est_c[first:], torch.stack([p[1] for p in returned[first:]]))
+    # before it only the start's held centres may move, and only onto the first step
+    assert all(float(p[1].abs().max()) == 0 for p in returned[:first])
+    assert all(float(c.norm()) == 0 or angle_between_deg(c, est_c[first]) < 1e-6 for c in est_c[:first])
 
 
 def test_a_start_held_at_the_first_centre_is_placed_along_the_first_two_view_step(features):
@@ -329,6 +326,8 @@ def test_a_start_held_at_the_first_centre_is_placed_along_the_first_two_view_ste
     assert first >= 4, "the walk must start slower than the keyframe parallax"
     assert all(float(p[1].abs().max()) == 0 for p in returned[:first])
     assert torch.equal(est_c[first:], torch.stack([p[1] for p in returned[first:]]))
+    assert torch.equal(est_r, torch.stack([p[0] for p in returned]))
+    assert status.tolist() == [int(p[2]) for p in returned]
     placed = [i for i in range(1, first) if float(est_c[i].norm()) > 0]
     assert len(placed) >= first - 2, "every frame but the first, under 1 px, is placed"
     for i in placed:

@@ -58,8 +58,9 @@ class Track:
     support: float = 0.0  # epipolar MSAC of its PnP poses on all matches since the tracks split
     explained: bool = False  # its points of known depth gave the pose of the last frame
     poses: list[Pose] = field(default_factory=list)
-    # the parallax of each of its last poses that a depthless keyframe held at its centre, moving: the
-    # frames a two-view step from that keyframe places along itself (KeyframeTracker); not yet settled
+    # the parallax of each of its last poses held at the keyframe's centre by plain rotation-only steps
+    # though past min_parallax_px: the frames a two-view step from that keyframe places along itself
+    # (KeyframeTracker); not yet settled
     pending: list[float] = field(default_factory=list)
     frames: int = 0  # frames this reading has moved through
     # (frame, (P, 3) float32 world points) of each keyframe with triangulated depths, as it was made
@@ -131,7 +132,9 @@ class KeyframeTracker:
       ``scale="relative"`` the depths it triangulates carry that scale on through the PnP steps, with
       ``scale="unit"`` (the paper's choice) every step has it. The frames just before it that the
       previous rule held at the keyframe's centre with a misfit of ``min_parallax_px`` or more (``Track.pending``,
-      kept unsettled) were moving: their centres move along this step by their misfit over its own.
+      kept unsettled) were moving: their centres move along this step by their misfit over its own. A
+      hold, a frame back under ``min_parallax_px``, another kind of step or a new keyframe ends such a run
+      for good. With ``scale="unit"`` no frame is held past ``min_parallax_px``, so none is placed.
 
     A frame becomes the keyframe once its parallax reaches ``keyframe_parallax_px`` or its matches
     drop below ``rekey_fraction`` of the keyframe's; its pose is then polished on the Sampson error
@@ -215,7 +218,8 @@ class KeyframeTracker:
         """
         c = self.conf
         kf, track.explained = track.keyframe, False
-        # only a rotation-only step that leaves the keyframe in place keeps the run of moving frames going
+        # the run of moving frames held at the centre goes on only through a plain rotation-only step
+        # that keeps the keyframe (below); every other step ends it, and its frames stay where they are
         pending, track.pending = track.pending, []
         if kf is None:
             self._new_keyframe(track, keypoints, descriptors)
@@ -242,7 +246,8 @@ class KeyframeTracker:
         if m.parallax < c["keyframe_parallax_px" if c["scale"] == "relative" else "min_parallax_px"]:
             self._rotation_step(track, m.rotation, rekey, keypoints, descriptors)
             if not rekey and m.parallax >= c["min_parallax_px"]:
-                track.pending = pending + [m.parallax]
+                pending.append(m.parallax)
+                track.pending = pending
             return None
         return self._essential_step(track, m, pending, keypoints, descriptors, may_split=not compare)
 
@@ -325,10 +330,13 @@ class KeyframeTracker:
 
     def _essential_step(self, track: Track, m: Matched, pending: list[float], keypoints, descriptors,
                         may_split: bool) -> Optional[Track]:
-        """Two-view pose when the keyframe has no known depths (start, after a pan or a cut).
+        """Two-view pose when the keyframe's depths give none (start, after a pan or a cut).
 
-        ``pending``: the parallax of each of the track's last frames held at the keyframe's centre while moving.
         A rival motion of nearly the winner's score is followed as a track of its own (class docstring).
+
+        Args:
+            pending: the parallax of each of the track's last frames held at the keyframe's centre while
+                moving (``Track.pending``), placed along the step when it succeeds.
         """
         c = self.conf
         n1, n2 = m.b1[:, :2] / m.b1[:, 2:], m.b2[:, :2] / m.b2[:, 2:]

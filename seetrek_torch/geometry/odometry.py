@@ -27,11 +27,11 @@ class Odometry:
     the other's explain, or after ``split_frames``. Meanwhile :meth:`update` returns the pose of the
     track ahead, and :meth:`trajectory` gives the kept track's poses for those frames.
 
-    A start from a keyframe without depths (the first frame, after a pan or a cut): its frames keep the
-    keyframe's centre (rotation-only steps) until the parallax reaches ``keyframe_parallax_px`` and a
-    two-view step fixes the translation. Those whose parallax had passed ``min_parallax_px`` were moving,
-    so :meth:`trajectory` places them along that step by their parallax over the step's; :meth:`update`
-    returned them where they were held.
+    A start from a keyframe whose depths give no pose (the first frame, after a pan or a cut;
+    ``scale="relative"``): its frames keep the keyframe's centre (rotation-only steps) until the parallax
+    reaches ``keyframe_parallax_px`` and a two-view step fixes the translation. Those whose parallax had
+    passed ``min_parallax_px`` were moving, so :meth:`trajectory` places them along that step by their
+    parallax over the step's; :meth:`update` returned them where they were held.
 
     ``update(keypoints (N, 2), descriptors (N, D))`` returns the frame's rotation (3, 3) camera-to-world,
     camera centre (3,) and :class:`StepStatus`; never NaN.
