@@ -303,6 +303,11 @@ def test_near_planar_start_follows_both_motions_and_keeps_the_right_one():
             assert angle_between_deg(centers[frame], truth[frame]) < 10
 
 
+# a placed centre is a multiple of the first step: the angle between them is rounding only, which acos
+# turns into ~1e-6 degrees; a held or misplaced centre would be off by degrees
+ON_THE_LINE_DEG = 1e-3
+
+
 def test_trajectory_is_what_update_returned_without_a_split(features):
     rotations, centers = synthetic.smooth_path(900)
     returned, (est_r, est_c, status) = run_returned(features, rotations[:40:4], centers[:40:4], rival_ratio=1.01)
@@ -312,7 +317,7 @@ def test_trajectory_is_what_update_returned_without_a_split(features):
     assert torch.equal(est_c[first:], torch.stack([p[1] for p in returned[first:]]))
     # before it only the start's held centres may move, and only onto the first step
     assert all(float(p[1].abs().max()) == 0 for p in returned[:first])
-    assert all(float(c.norm()) == 0 or angle_between_deg(c, est_c[first]) < 1e-6 for c in est_c[:first])
+    assert all(float(c.norm()) == 0 or angle_between_deg(c, est_c[first]) < ON_THE_LINE_DEG for c in est_c[:first])
 
 
 def test_a_start_held_at_the_first_centre_is_placed_along_the_first_two_view_step(features):
@@ -334,7 +339,7 @@ def test_a_start_held_at_the_first_centre_is_placed_along_the_first_two_view_ste
         # the median misfit measures the baseline with noise: within 0.15 of the true share, where a held
         # centre is off by the whole share (0.5-0.75 here)
         assert abs(float(est_c[i].norm() / est_c[first].norm()) - i / first) < 0.15, i
-        assert angle_between_deg(est_c[i], est_c[first]) < 1e-6
+        assert angle_between_deg(est_c[i], est_c[first]) < ON_THE_LINE_DEG
 
 
 def _object_brought_nearer(scene_points: int, object_points: int, seed: int, **conf):
