@@ -65,7 +65,7 @@ def render_videos(count: int, seconds: float, size: tuple[int, int]) -> list[Pat
 
 def results_path(name: str) -> Path:
     """``benchmarks/results/<name>-<cpu>.json``: results named by the CPU they were measured on."""
-    return Path(__file__).resolve().parent / "results" / f"{name}-{cpu_kind(machine_record()['cpu']['model'])}.json"
+    return Path(__file__).resolve().parent / "results" / f"{name}-{cpu_kind(machine_record()['cpu'])}.json"
 
 
 def run_once(engine: str, workers: int, videos: list[str], nodes: int = 0) -> dict:

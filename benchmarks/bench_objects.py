@@ -31,9 +31,10 @@ from the first run (every run's are kept in the JSON and checked equal):
   it whole and at most 45 degrees off square in which a box of its class is centred on it, and the same for views
   that show 30-99% of it; other classes' boxes centred on a photo are counted against it.
 
-Results go to ``benchmarks/results/objects-<cpu kind>.json`` and ``.txt`` (the printed report), the CPU kind from
-its model name (``AMD EPYC`` -> ``amd-epyc``); ``--smoke`` (CI: the first 120 frames of one scene at 320x240, one
-run, well under a minute) writes them to the cache directory instead and asserts nothing.
+Results go to ``benchmarks/results/objects-<cpu kind>.json`` and ``.txt`` (the printed report), the CPU kind
+from its model name and widest vector unit (``AMD EPYC`` with AVX2 only -> ``amd-epyc-avx2``); ``--smoke`` (CI:
+the first 120 frames of one scene at 320x240, one run, well under a minute) writes them to the cache directory
+instead and asserts nothing.
 """
 
 from __future__ import annotations
@@ -528,7 +529,7 @@ def main(argv: list[str] | None = None) -> int:
     lines.append(f"\ntotal {document['total_s']:.0f} s")
     print("\n".join(lines))
     path = args.json or ((args.cache_dir / "objects-smoke.json") if args.smoke
-                         else RESULTS / f"objects-{cpu_kind(machine['cpu']['model'])}.json")
+                         else RESULTS / f"objects-{cpu_kind(machine['cpu'])}.json")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(document, indent=1, default=_json_default) + "\n")
     path.with_suffix(".txt").write_text("\n".join(lines) + "\n")

@@ -59,6 +59,7 @@ from seetrek_torch.testing import read_tum_trajectory
 from seetrek_torch.video import open_video
 
 import real_clips
+from run_record import source_state
 from metrics import EST_ZERO, poses_from, score
 from reference_vo import KITTI_INTRINSICS, ReferenceOdometry, ReferenceTrack, _grey, reference_odometry
 from sequences import FPS, SEQUENCES, SMOKE_FRAMES, SMOKE_SEQUENCES, SMOKE_SIZE, cache_dir, render
@@ -316,6 +317,20 @@ def reach(rows: list[dict[str, Any]], sequences: dict[str, Any]) -> list[str]:
     return lines
 
 
+def rendered_report(results: dict[str, Any]) -> str:
+    """The printed (and saved) report of the rendered sequences: the table, issue 3's targets, the spread."""
+    rows = results["results"]
+    lines = [run_line("rendered sequences", results), table(rows)]
+    targets = reach(rows, results["sequences"])
+    if targets:
+        lines += ["", "issue 3 targets, ours and reference with the true intrinsics:", *targets]
+    if results["settings"]["jitter"]:
+        lines += ["", f"spread of ours over the plain run and {results['settings']['jitter']} jittered ones:",
+                  *spread(rows)]
+    lines.append(f"\ntotal {results['total_s']:.0f} s")
+    return "\n".join(lines)
+
+
 def spread(rows: list[dict[str, Any]]) -> list[str]:
     """Per sequence, the median and range of ATE/spread over ``ours`` and its jittered runs, and how many
     of them lose the step directions (p90 >= 60 degrees)."""
@@ -545,9 +560,7 @@ def real_targets(results: dict[str, Any]) -> list[str]:
 
 def real_report(results: dict[str, Any]) -> str:
     """The printed (and saved) real-footage report."""
-    machine = results["environment"]["machine_record"]["cpu"]
-    lines = [f"real footage (benchmarks/real_clips.py), {machine['model']}, {machine['cores']} cores, torch threads "
-             f"{results['environment']['torch_threads']}, OpenCV threads {results['environment']['opencv_threads']}",
+    lines = [run_line("real footage (benchmarks/real_clips.py)", results),
              "intrinsics: the clip's documented ones where it has them, else the library's default (60 degree "
              "horizontal FOV), the same for every method"]
     for name, clip in results["clips"].items():
@@ -572,7 +585,28 @@ def environment() -> dict[str, Any]:
     """Versions, threads, the CPU and the kernels chosen for it, as every results file records them."""
     return {"python": platform.python_version(), "torch": torch.__version__, "opencv": cv2.__version__,
             "evo": evo.__version__, "torch_threads": torch.get_num_threads(),
-            "opencv_threads": cv2.getNumThreads(), "machine": platform.machine(), "machine_record": machine_record()}
+            "opencv_threads": cv2.getNumThreads(), "machine": platform.machine(), "machine_record": machine_record(),
+            "source": source_state()}
+
+
+def run_line(what: str, results: dict[str, Any]) -> str:
+    """The report's first line: what ran, the command, the CPU (name, family/model, vector flags), the threads
+    and the commit."""
+    env = results["environment"]
+    cpu, source = env["machine_record"]["cpu"], env["source"]
+    numbers = f" family {cpu['family']} model {cpu['model_number']}" if cpu.get("family") is not None else ""
+    changed = " with uncommitted changes" if source["uncommitted_changes"] else ""
+    return (f"{what} (python benchmarks/bench_odometry.py {' '.join(results['settings']['argv'])}), {cpu['model']}"
+            f"{numbers}, flags {' '.join(cpu['flags'])}, {cpu['cores']} cores, torch threads {env['torch_threads']}, "
+            f"OpenCV threads {env['opencv_threads']}, commit {source['commit']}{changed}")
+
+
+def write_results(path: Path, results: dict[str, Any], report: str) -> None:
+    """The JSON at ``path`` and the printed report beside it (``.txt``)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(results, indent=1) + "\n")
+    path.with_suffix(".txt").write_text(report + "\n")
+    print(f"wrote {path} and {path.with_suffix('.txt').name}", file=sys.stderr)
 
 
 def main_real(args: argparse.Namespace) -> int:
@@ -585,17 +619,14 @@ def main_real(args: argparse.Namespace) -> int:
         print(f"bench_odometry --real: {exc}", file=sys.stderr)
         return 2
     results = run_real(args)
-    results = {"settings": {"real": True, "clips": args.clip_names, "frames": args.frames, "smoke": args.smoke,
+    results = {"settings": {"argv": args.argv, "real": True, "clips": args.clip_names, "frames": args.frames, "smoke": args.smoke,
                             "methods": args.real_methods, "static_drift_deg": STATIC_DRIFT_DEG,
                             "reverse_ratio": REVERSE_RATIO, "est_zero": EST_ZERO},
                "environment": environment(),
                "total_s": time.perf_counter() - started, **results}
     report = real_report(results)
     print(report)
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(results, indent=1) + "\n")
-    args.json.with_suffix(".txt").write_text(report + "\n")
-    print(f"wrote {args.json} and {args.json.with_suffix('.txt').name}", file=sys.stderr)
+    write_results(args.json, results, report)
     return 0
 
 
@@ -610,7 +641,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--threads", type=int,
                         help="torch and OpenCV threads (default: theirs, every core); 1 keeps timings stable on a "
                              "busy machine, where spinning thread pools lose most of their time")
-    parser.add_argument("--json", type=Path, help=f"results file (default {DEFAULT_JSON}; smoke: in the cache)")
+    parser.add_argument("--json", type=Path,
+                        help=f"results file, the report beside it as .txt (default {DEFAULT_JSON.name} or, with "
+                             f"--real, {DEFAULT_REAL_JSON.name} in results/ for a full run; a smoke run or one of a "
+                             "subset (--sequences, --clips, --methods, --frames, --no-reference) writes to the cache "
+                             "instead, so it never replaces a full run's results)")
     parser.add_argument("--jitter", type=int, default=0,
                         help=f"also run ours N times on grey frames with seeded noise of width {JITTER}, and print "
                              "the spread of the results (default 0)")
@@ -621,6 +656,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                              f"{REAL_SMOKE_FRAMES} frames)")
     parser.add_argument("--clips", help=f"with --real: comma-separated subset of {','.join(real_clips.CLIPS)}")
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     if args.real:
         return _real_args(parser, args)
     names = args.sequences.split(",") if args.sequences else list(SMOKE_SEQUENCES if args.smoke else SEQUENCES)
@@ -641,7 +677,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         args.frames = min(args.frames or SMOKE_FRAMES, SMOKE_FRAMES)
     args.size = SMOKE_SIZE if args.smoke else (480, 640)
     if args.json is None:
-        args.json = cache_dir() / "odometry-smoke.json" if args.smoke else DEFAULT_JSON
+        partial = args.smoke or args.sequences or args.methods or args.frames or args.no_reference
+        args.json = cache_dir() / ("odometry-smoke.json" if args.smoke else "odometry-partial.json") if partial \
+            else DEFAULT_JSON
     return args
 
 
@@ -657,7 +695,9 @@ def _real_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> arg
     args.clip_names = names
     args.real_methods = ["ours"] if args.no_reference else list(REAL_METHODS)
     if args.json is None:
-        args.json = cache_dir() / "odometry-real-smoke.json" if args.smoke else DEFAULT_REAL_JSON
+        partial = args.smoke or args.clips or args.frames or args.no_reference
+        args.json = cache_dir() / ("odometry-real-smoke.json" if args.smoke else "odometry-real-partial.json") \
+            if partial else DEFAULT_REAL_JSON
     return args
 
 
@@ -690,25 +730,18 @@ def main(argv: list[str] | None = None) -> int:
             row["wall_s"] = time.perf_counter() - method_start
             rows.append(row)
             print(f"  {method}: {row['wall_s']:.1f} s", file=sys.stderr)
-    total_s = time.perf_counter() - started
-    print(table(rows))
-    lines = reach(rows, sequences)
-    if lines:
-        print("\n".join(["", "issue 3 targets, ours and reference with the true intrinsics:", *lines]))
-    if args.jitter:
-        print("\n".join(["", f"spread of ours over the plain run and {args.jitter} jittered ones:", *spread(rows)]))
-    print(f"\ntotal {total_s:.0f} s")
     results = {
-        "settings": {"interval": CONFIG.interval, "fps": FPS, "size": list(args.size), "frames": args.frames,
-                     "smoke": args.smoke, "methods": args.chosen, "jitter": args.jitter, "jitter_width": JITTER},
+        "settings": {"argv": args.argv, "interval": CONFIG.interval, "fps": FPS, "size": list(args.size),
+                     "frames": args.frames, "smoke": args.smoke, "methods": args.chosen, "jitter": args.jitter,
+                     "jitter_width": JITTER},
         "environment": environment(),
-        "total_s": total_s,
+        "total_s": time.perf_counter() - started,
         "sequences": sequences,
         "results": rows,
     }
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(results, indent=1) + "\n")
-    print(f"wrote {args.json}", file=sys.stderr)
+    report = rendered_report(results)
+    print(report)
+    write_results(args.json, results, report)
     return 0
 
 

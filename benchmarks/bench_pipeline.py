@@ -53,10 +53,9 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from run_record import parse_size, source_state, versions
+from run_record import cpu_kind, parse_size, source_state, versions
 
 HERE = Path(__file__).resolve().parent
-DEFAULT_JSON = HERE / "results" / "pipeline.json"
 LAPS_PER_MINUTE = 2.0
 SMOKE_SECONDS, SMOKE_SIZE = 3.0, (240, 320)
 METHODS = ("reference", "paper", "fast", "floor")
@@ -564,6 +563,14 @@ def _machine(kernels: str) -> dict[str, Any]:
     return {"cpu": cpu_info().to_dict(), "kernels_requested": kernels, "environment": KERNEL_ENVIRONMENTS[kernels]}
 
 
+def default_json(kernels: str) -> Path:
+    """``results/pipeline-<cpu kind>[-kernels-avx2].json``: named by the CPU and the kernels it ran with."""
+    from seetrek_torch.runtime.cpu import cpu_info
+
+    forced = "" if kernels == "auto" else f"-kernels-{kernels}"
+    return HERE / "results" / f"pipeline-{cpu_kind(cpu_info().to_dict())}{forced}.json"
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--video", type=Path, help="a video file instead of the rendered walk")
@@ -581,7 +588,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="auto: the kernels each library picks for this CPU; avx2: those of an AVX2-only CPU")
     parser.add_argument("--smoke", action="store_true",
                         help=f"CI mode: {SMOKE_SECONDS:g} s at {SMOKE_SIZE[1]}x{SMOKE_SIZE[0]}, 1 run, every method")
-    parser.add_argument("--json", type=Path, help=f"results file (default {DEFAULT_JSON}; smoke: in the cache dir)")
+    parser.add_argument("--json", type=Path,
+                        help="results file (default results/pipeline-<cpu kind>.json, with -kernels-avx2 before the "
+                             "suffix under --kernels avx2: a run on one CPU never overwrites another's; smoke: in the "
+                             "cache dir)")
     parser.add_argument("--worker", choices=sorted(JOBS), help=argparse.SUPPRESS)
     parser.add_argument("--spec", type=json.loads, help=argparse.SUPPRESS)
     parser.add_argument("--worker-out", type=Path, help=argparse.SUPPRESS)
@@ -613,7 +623,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if args.smoke:
         args.seconds, args.size, args.runs = SMOKE_SECONDS, SMOKE_SIZE, 1
     if args.json is None:
-        args.json = args.cache_dir / "pipeline-smoke.json" if args.smoke else DEFAULT_JSON
+        args.json = args.cache_dir / "pipeline-smoke.json" if args.smoke else default_json(args.kernels)
     return args
 
 

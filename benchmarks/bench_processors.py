@@ -31,7 +31,7 @@ Medians over ``--runs`` after one warm-up, with ``torch.set_num_threads`` at eac
 workers run with one), the thread settings interleaved run by run. The machine is shared: the run waits up to
 5 minutes for a load average below 1.5 and records the load before and after. Results go to
 ``benchmarks/results/processors-<cpu kind>.json`` and ``.txt`` (the printed report), the CPU kind from its model
-name (``AMD EPYC`` -> ``amd-epyc``).
+name and widest vector unit (``AMD EPYC`` with AVX2 only -> ``amd-epyc-avx2``).
 """
 
 from __future__ import annotations
@@ -358,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     started = time.perf_counter()
     machine = machine_record()
-    kind = cpu_kind(machine["cpu"]["model"])
+    kind = cpu_kind(machine["cpu"])
     args.json = args.json or HERE / "results" / f"processors-{kind}.json"
     load_start, waited = wait_for_load(LOAD_LIMIT, args.max_wait, LOAD_POLL_S)
     source_start = source_state(["tests/tiny_hf.py", "transforms"])

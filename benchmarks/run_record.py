@@ -19,18 +19,23 @@ ROOT = Path(__file__).resolve().parent.parent
 __all__ = ["cpu_kind", "source_state", "versions", "parse_size", "wait_for_load"]
 
 
-def cpu_kind(model: str) -> str:
-    """A file-name slug of the CPU's family: the words of its model name before the first one with a digit.
+def cpu_kind(cpu: dict) -> str:
+    """A file-name slug of the CPU (``machine_record()["cpu"]``): the words of its model name before the first
+    one with a digit, then its widest vector unit (``amx``, ``avx512``, ``avx2``), which the name does not tell.
 
-    ``AMD EPYC`` and ``AMD EPYC 7763 64-Core Processor`` -> ``amd-epyc``; ``Intel(R) Xeon(R) Platinum 8480+`` ->
-    ``intel-xeon-platinum``.
+    ``AMD EPYC`` with AVX2 only -> ``amd-epyc-avx2``, with AVX-512 -> ``amd-epyc-avx512``; ``Intel(R) Xeon(R)
+    Platinum 8480+`` with AMX -> ``intel-xeon-platinum-amx``.
     """
     words = []
-    for word in re.sub(r"\((r|tm)\)", " ", model.lower()).split():
+    for word in re.sub(r"\((r|tm)\)", " ", cpu["model"].lower()).split():
         if any(c.isdigit() for c in word) or word in ("cpu", "processor", "@"):
             break
         words.append(re.sub(r"[^a-z]+", "", word))
-    return "-".join(w for w in words if w)[:40] or "cpu"
+    name = "-".join(w for w in words if w)[:40] or "cpu"
+    flags = set(cpu["flags"])
+    unit = next((unit for unit, flag in (("amx", "amx_tile"), ("avx512", "avx512f"), ("avx2", "avx2")) if flag in flags),
+                None)
+    return f"{name}-{unit}" if unit else name
 
 
 def source_state(extra: Sequence[str] = ()) -> dict[str, object]:

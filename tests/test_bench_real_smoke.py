@@ -63,7 +63,8 @@ def test_real_benchmark_smoke_run(tmp_path):
                           "--json", str(results)], cwd=ROOT, env=dict(os.environ), capture_output=True, text=True,
                          timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
-    assert "targets for ours:" in run.stdout and "cores" in run.stdout.splitlines()[0]
+    first = run.stdout.splitlines()[0]
+    assert "targets for ours:" in run.stdout and "cores" in first and "commit" in first
     assert results.with_suffix(".txt").read_text().strip() == run.stdout.strip()
     data = json.loads(results.read_text())
     assert set(data["clips"]) == {"vtest", "visp_cube"}

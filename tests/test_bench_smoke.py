@@ -26,6 +26,9 @@ def test_benchmark_smoke_run(tmp_path):
                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "ATE/sprd" in run.stdout and "spread of ours over the plain run and 1 jittered ones" in run.stdout
+    first = run.stdout.splitlines()[0]  # what ran, on which CPU and commit
+    assert first.startswith("rendered sequences (python benchmarks/bench_odometry.py --smoke") and "commit" in first
+    assert results.with_suffix(".txt").read_text().strip() == run.stdout.strip()
     data = json.loads(results.read_text())
     assert set(data) >= {"settings", "environment", "sequences", "results", "total_s"}
     assert set(data["sequences"]) == {"tum_fr1_xyz", "smooth"}

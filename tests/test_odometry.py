@@ -1,6 +1,8 @@
 """Odometry on real Kornia geometry: the Middlebury motorcycle pair and rendered sequences with known poses."""
 
 import math
+import platform
+import sys
 
 import pytest
 import torch
@@ -145,6 +147,8 @@ def test_kernel_choice_follows_the_cpu_and_the_switch(monkeypatch):
     native = "amx_bf16" in info.flags or "avx512_bf16" in info.flags
     assert cpu.matcher_dtype() == (torch.bfloat16 if native else torch.float32)
     assert info.cores >= 1 and info.model
+    if sys.platform == "linux" and platform.machine() == "x86_64":  # /proc/cpuinfo names them, as lscpu does
+        assert isinstance(info.family, int) and isinstance(info.model_number, int)
     monkeypatch.setenv(cpu.KERNELS_ENV, "avx2")
     assert cpu.matcher_dtype() == torch.float32
     assert cpu.kernel_choices()["mode"] == "avx2"

@@ -35,9 +35,16 @@ _NATIVE_BF16 = ("avx512_bf16", "amx_bf16")
 
 @dataclass(frozen=True)
 class CpuInfo:
-    """The CPU's model name, the cores this process may use, and which of :data:`VECTOR_FLAGS` it has."""
+    """The CPU's model name, its family and model numbers (as ``lscpu`` gives them; None where unknown), the
+    cores this process may use, and which of :data:`VECTOR_FLAGS` it has.
+
+    The name alone does not tell CPUs apart: under KVM an AVX2-only AMD EPYC (family 25, model 1) and one with
+    AVX-512 (family 25, model 17) are both ``AMD EPYC``.
+    """
 
     model: str
+    family: int | None
+    model_number: int | None
     cores: int
     flags: tuple[str, ...]
 
@@ -47,22 +54,26 @@ class CpuInfo:
 
 @functools.lru_cache(maxsize=1)
 def cpu_info() -> CpuInfo:
-    """This CPU's model name, usable cores and vector flags (from ``/proc/cpuinfo`` where there is one)."""
-    model, flags = platform.processor() or platform.machine(), set()
+    """This CPU's model name and numbers, usable cores and vector flags (from ``/proc/cpuinfo`` where there is one)."""
+    fields: dict[str, str] = {}
     try:
         with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as file:
-            for line in file:
+            for line in file:  # the first processor's block is enough: its "flags" line ends what is read
                 key, _, value = line.partition(":")
-                key = key.strip()
-                if key == "model name":
-                    model = value.strip()
-                elif key == "flags":
-                    flags = set(value.split())
+                fields.setdefault(key.strip(), value.strip())
+                if key.strip() == "flags":
                     break
     except OSError:
         pass
+    flags = set(fields.get("flags", "").split())
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return CpuInfo(model=model, cores=cores, flags=tuple(flag for flag in VECTOR_FLAGS if flag in flags))
+    return CpuInfo(model=fields.get("model name") or platform.processor() or platform.machine(),
+                   family=_number(fields.get("cpu family")), model_number=_number(fields.get("model")),
+                   cores=cores, flags=tuple(flag for flag in VECTOR_FLAGS if flag in flags))
+
+
+def _number(value: str | None) -> int | None:
+    return int(value) if value is not None and value.isdigit() else None
 
 
 def kernel_mode() -> str:
