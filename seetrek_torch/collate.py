@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import os
 import warnings
 from dataclasses import dataclass, field
@@ -99,8 +98,9 @@ def uniform_frames(video: Any, keyframes: int, question: str, error: str = "", b
         info = source.info
         first, last = 0, info.num_frames - 1
         if bounds is not None:
-            first = max(first, math.ceil(float(bounds[0]) * info.fps))
-            last = min(last, math.floor(float(bounds[1]) * info.fps))
+            times = source.frame_times(torch.arange(info.num_frames))
+            first = int(torch.searchsorted(times, float(bounds[0])))
+            last = int(torch.searchsorted(times, float(bounds[1]), right=True)) - 1
         if last < first:
             raise InputError(f"{info.name}: bounds {tuple(bounds)} hold no frame of the video")
         indices = torch.linspace(first, last, keyframes).round().long().unique()

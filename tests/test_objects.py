@@ -213,23 +213,24 @@ def test_objects_with_known_poses_come_out_in_metres(sample_objects, tmp_path):
 def test_bad_poses_fail_clearly_or_leave_frames_out(walk_poses, tmp_path):
     tum, matrices, scannet = walk_poses
     frames = torch.arange(0, 90, 8)
+    times = frames.double() / 30.0
     late = tmp_path / "late.txt"
     late.write_text("\n".join(f"{100 + i / 30:.6f} 0 0 0 0 0 0 1" for i in range(90)))
     with pytest.raises(InputError, match="late.txt: no pose within"):
-        sampled_poses(late, frames, 30.0, 90)
+        sampled_poses(late, frames, times, 30.0, 90)
     with pytest.raises(InputError, match="reach frame 88"):
-        sampled_poses(matrices[:50], frames, 30.0, 90)
+        sampled_poses(matrices[:50], frames, times, 30.0, 90)
     with pytest.raises(InputError, match="no readable 4x4 pose at 200.txt"):
-        sampled_poses(scannet, torch.tensor([0, 200]), 30.0, 300)
+        sampled_poses(scannet, torch.tensor([0, 200]), torch.tensor([0.0, 6.7]), 30.0, 300)
     broken = matrices.clone()
     broken[16] = float("-inf")  # ScanNet's mark of a lost pose
     broken[24, :3, :3] *= 2  # not a rotation
     with pytest.warns(UserWarning, match="2 of 12 sampled frames have no finite rigid pose"):
-        rotations, centers, known = sampled_poses(broken, frames, 30.0, 90)
+        rotations, centers, known = sampled_poses(broken, frames, times, 30.0, 90)
     assert known.tolist() == [i not in (2, 3) for i in range(12)] and torch.isfinite(centers).all()
     assert torch.equal(centers[2], centers[1]) and torch.equal(centers[3], centers[1])
     with pytest.raises(InputError, match="none of the 12 sampled frames"):
-        sampled_poses(torch.full((90, 4, 4), float("nan")), frames, 30.0, 90)
+        sampled_poses(torch.full((90, 4, 4), float("nan")), frames, times, 30.0, 90)
 
 
 def test_prompt_lines_of_objects_follow_the_preset():

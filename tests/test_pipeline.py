@@ -37,7 +37,7 @@ def test_sample_video_end_to_end(sample_result):
     seen = set().union(*a.class_sets)
     assert {"person", "cat"} <= seen
     # the keyframes are exactly Balanced-TopK over the valid frames
-    expected = select_keyframes(a.class_sets, 8, "balanced", valid_mask(a.frame_indices, a.fps, None, a.step_ok))
+    expected = select_keyframes(a.class_sets, 8, "balanced", valid_mask(a.frame_times, None, a.step_ok))
     assert torch.equal(a.frame_indices[expected], r.keyframe_indices)
     # markers carry the colour of the keyframe's place on the trajectory
     cx, cy, radius = marker_geometry(480, 640)

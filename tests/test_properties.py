@@ -54,7 +54,7 @@ def test_keyframes_lie_inside_the_time_bounds(sets, k, method, interval, fps, st
     times = indices.double() / fps
     inside = (times >= start) & (times <= start + length)
     try:
-        valid = valid_mask(indices, fps, (start, start + length))
+        valid = valid_mask(times, (start, start + length))
     except InputError:
         assert not inside.any()
         return

@@ -86,12 +86,12 @@ def test_fewer_valid_frames_than_k_falls_back_to_uniform_with_warning():
 
 def test_valid_mask_bounds_in_seconds():
     idx = torch.arange(0, 120, 4)
-    mask = valid_mask(idx, fps=30.0, bounds=(1.0, 2.0))
+    mask = valid_mask(idx.double() / 30.0, bounds=(1.0, 2.0))
     assert idx[mask].min() >= 30 and idx[mask].max() <= 60
-    with pytest.raises(InputError, match="hold no sampled frame"):
-        valid_mask(idx, fps=30.0, bounds=(100.0, 200.0))
+    with pytest.raises(InputError, match=r"hold no sampled frame \(sampled span 0-3.87 s\)"):
+        valid_mask(idx.double() / 30.0, bounds=(100.0, 200.0))
     with pytest.raises(InputError, match="start must not exceed end"):
-        valid_mask(idx, fps=30.0, bounds=(3.0, 1.0))
+        valid_mask(idx.double() / 30.0, bounds=(3.0, 1.0))
 
 
 def test_bad_arguments():

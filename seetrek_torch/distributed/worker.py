@@ -84,7 +84,7 @@ class VideoWorker:
                     raise SeeTrekError(f"{source.info.name}: the odometry produced non-finite poses")
                 if self.cache is not None:
                     self.cache.store(item["path"], config, analysis)
-            valid_mask(analysis.frame_indices, analysis.fps, bounds, analysis.step_ok)  # a bad bounds entry fails here
+            valid_mask(analysis.frame_times, bounds, analysis.step_ok)  # a bad bounds entry fails here
             out["analysis"] = analysis.to_dict()
             if self.images:
                 out["images"] = self._write_images(item["key"], self.seetrek.encode(source, analysis, bounds=bounds))

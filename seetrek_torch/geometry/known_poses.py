@@ -1,7 +1,7 @@
 """Camera poses given with a video (ScanNet, ARKitScenes, TUM-style scans record them): read and checked.
 
 Three forms, camera-to-world 4x4 in metres: a TUM trajectory file (``timestamp tx ty tz qx qy qz qw`` per
-line, timestamps in seconds from the video's start, matched to the frames' times), a ``(T, 4, 4)`` tensor
+line, timestamps in seconds from the video's first frame, matched to the times the frames are shown at), a ``(T, 4, 4)`` tensor
 with one pose per source frame, or a folder of per-frame 4x4 text files named by frame number (ScanNet's
 ``pose/0.txt``, ``pose/1.txt``, ...). A pose that is not finite or not rigid (ScanNet writes ``-inf``
 where its tracking failed) leaves its frame without a pose, with a warning; the poses come out relative to
@@ -26,14 +26,16 @@ PosesInput = Union[str, os.PathLike, torch.Tensor]
 _RIGID_TOLERANCE = 1e-3
 
 
-def sampled_poses(poses: PosesInput, frame_indices: torch.Tensor, fps: float, num_frames: int
+def sampled_poses(poses: PosesInput, frame_indices: torch.Tensor, times: torch.Tensor, fps: float, num_frames: int
                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The given poses of the sampled frames, relative to the first of them that has one.
 
     Args:
         poses: a TUM file, a (T, 4, 4) tensor per source frame, or a folder of per-frame 4x4 text files.
         frame_indices: (M,) long source frame numbers of the sampled frames.
-        fps, num_frames: of the source.
+        times: (M,) float64 seconds at which they are shown (a TUM file's timestamps are matched to these,
+            within half a frame at ``fps``).
+        fps, num_frames: of the source (its mean frame rate).
 
     Returns:
         rotations (M, 3, 3) float32 camera-to-world, centres (M, 3) float32 in metres, and known (M,) bool.
@@ -43,7 +45,7 @@ def sampled_poses(poses: PosesInput, frame_indices: torch.Tensor, fps: float, nu
         InputError: a missing or unreadable input, timestamps that miss the sampled frames, a tensor of the
             wrong shape, or no usable pose at all.
     """
-    matrices = _matrices(poses, frame_indices, fps, num_frames)
+    matrices = _matrices(poses, frame_indices, times, fps, num_frames)
     known = _rigid(matrices)
     name = _name(poses)
     if not bool(known.any()):
@@ -62,7 +64,8 @@ def _name(poses: PosesInput) -> str:
     return "tensor" if isinstance(poses, torch.Tensor) else os.fspath(poses)
 
 
-def _matrices(poses: PosesInput, frame_indices: torch.Tensor, fps: float, num_frames: int) -> torch.Tensor:
+def _matrices(poses: PosesInput, frame_indices: torch.Tensor, times: torch.Tensor, fps: float,
+              num_frames: int) -> torch.Tensor:
     """(M, 4, 4) float64 of the sampled frames, as given (not yet checked)."""
     if isinstance(poses, torch.Tensor):
         if poses.ndim != 3 or poses.shape[1:] != (4, 4) or not poses.is_floating_point():
@@ -80,7 +83,7 @@ def _matrices(poses: PosesInput, frame_indices: torch.Tensor, fps: float, num_fr
         return torch.stack([_pose_file(path, int(frame)) for frame in frame_indices.tolist()])
     if not path.is_file():
         raise InputError(f"poses {path}: no such file or folder")
-    return _tum(path, frame_indices.double() / fps, fps)
+    return _tum(path, times, fps)
 
 
 def _pose_file(folder: Path, frame: int) -> torch.Tensor:

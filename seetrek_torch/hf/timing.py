@@ -21,9 +21,15 @@ def _source(result: Any) -> tuple[float, int]:
 
 
 def keyframe_times(result: Any, repeat: int = 1) -> torch.Tensor:
-    """(K * repeat,) float64 seconds of the frames of the keyframes' video block, each keyframe ``repeat`` times."""
-    fps, _ = _source(result)
-    return result.keyframe_indices.repeat_interleave(repeat).double() / fps
+    """(K * repeat,) float64 seconds of the frames of the keyframes' video block, each keyframe ``repeat`` times:
+    the times they are shown at (``VideoAnalysis.frame_times``) where the result has its analysis, else their
+    frame numbers at the source's frame rate."""
+    analysis = getattr(result, "analysis", None)
+    if analysis is not None:
+        times = analysis.frame_times[torch.searchsorted(analysis.frame_indices, result.keyframe_indices)]
+    else:
+        times = result.keyframe_indices.double() / _source(result)[0]
+    return times.repeat_interleave(repeat)
 
 
 def video_metadata(result: Any, repeat: int = 1) -> dict[str, Any]:

@@ -213,6 +213,7 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
     if not indices:
         raise _no_frames(source)
     frame_indices = torch.cat(indices).long()
+    frame_times = source.frame_times(frame_indices)
     boxes = Boxes.of_frames(frame_boxes)
     objects = None
     if tracking:
@@ -222,7 +223,8 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
                                    tracker.intrinsics, frame_indices,
                                    (int(info.height), int(info.width)), info.name, tracker.appearance)
     if poses is not None:
-        known_rotations, known_centers, known = sampled_poses(poses, frame_indices, info.fps, info.num_frames)
+        known_rotations, known_centers, known = sampled_poses(poses, frame_indices, frame_times, info.fps,
+                                                             source.info.num_frames)
         if objects is not None:
             objects = _onto_known_poses(objects, centers, status, known_centers, known, info.name)
         rotations, centers, status = known_rotations, known_centers, _known_status(known)
@@ -242,6 +244,7 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
         boxes=boxes,
         objects=objects,
         units="relative" if poses is None else "metres",
+        frame_times=frame_times,
         timings=timer,
     )
 

@@ -89,7 +89,7 @@ class SeeTrek(torch.nn.Module):
         if not isinstance(analysis, VideoAnalysis):
             raise InputError(f"analysis must be a VideoAnalysis, got {type(analysis).__name__}")
         c = self.config
-        valid = valid_mask(analysis.frame_indices, analysis.fps, bounds, analysis.step_ok) & analysis.detected
+        valid = valid_mask(analysis.frame_times, bounds, analysis.step_ok) & analysis.detected
         chosen = select_keyframes(analysis.class_sets, c.keyframes, c.selection, valid, analysis.detection_counts)
         frame_numbers = analysis.frame_indices[chosen]
         with self._opened(video) as source:

@@ -18,7 +18,7 @@ from ..semantics.boxes import Boxes
 __all__ = ["VideoAnalysis", "SeeTrekResult", "ANALYSIS_VERSION", "UNITS"]
 
 UNITS = ("relative", "metres")
-ANALYSIS_VERSION = 4  # 2: the detected mask; 3: detection counts; 4: boxes, objects, units
+ANALYSIS_VERSION = 5  # 2: the detected mask; 3: detection counts; 4: boxes, objects, units; 5: frame times
 
 
 @dataclass
@@ -45,6 +45,9 @@ class VideoAnalysis:
         objects: the object instances in 3D (``objects=True``, :class:`~seetrek_torch.objects.instances.ObjectInstance`:
             class, position in the frame and units of ``positions``, source frames seen in, score); None: not asked for.
         units: ``"relative"`` (odometry: the path up to scale) or ``"metres"`` (known poses were given).
+        frame_times: (M,) float64 seconds from the source's first frame at which each sampled frame is shown
+            (:meth:`~seetrek_torch.video.VideoSource.frame_times`: its timestamp, uneven at a variable frame
+            rate); None given: ``frame_indices / fps``. What ``bounds`` and the times of known poses refer to.
         timings: seconds spent per stage of the analysis pass (informative, not compared).
     """
 
@@ -62,6 +65,7 @@ class VideoAnalysis:
     boxes: Optional[Boxes] = None
     objects: Optional[list] = None
     units: str = "relative"
+    frame_times: Optional[torch.Tensor] = None
     timings: dict = field(default_factory=dict, compare=False)
 
     def __post_init__(self) -> None:
@@ -79,6 +83,12 @@ class VideoAnalysis:
             raise InputError(f"VideoAnalysis: a box lies on sampled frame {int(self.boxes.frame.max())} of {m}")
         if self.units not in UNITS:
             raise InputError(f"VideoAnalysis: units must be one of {UNITS}, got {self.units!r}")
+        if self.frame_times is None:
+            self.frame_times = self.frame_indices.double() / self.fps
+        times = self.frame_times
+        if times.dtype != torch.float64 or tuple(times.shape) != (m,) or not bool(torch.isfinite(times).all()):
+            raise InputError(f"VideoAnalysis: frame_times must be a ({m},) finite float64 tensor, "
+                             f"got {times.dtype} {tuple(times.shape)}")
 
     def object_counts(self) -> dict[str, int]:
         """Object instances per class name (``objects=True``); empty when objects were not asked for."""
@@ -110,6 +120,7 @@ class VideoAnalysis:
             "boxes": None if self.boxes is None else self.boxes.to_dict(),
             "objects": None if self.objects is None else [instance.to_dict() for instance in self.objects],
             "units": self.units,
+            "frame_times": self.frame_times.tolist(),
             "timings": {k: float(v) for k, v in self.timings.items()},
         }
 
@@ -134,6 +145,7 @@ class VideoAnalysis:
             boxes=None if data["boxes"] is None else Boxes.from_dict(data["boxes"]),
             objects=None if data["objects"] is None else [ObjectInstance.from_dict(o) for o in data["objects"]],
             units=data["units"],
+            frame_times=torch.tensor(data["frame_times"], dtype=torch.float64).reshape(m),
             timings=dict(data.get("timings", {})),
         )
 

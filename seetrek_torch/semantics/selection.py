@@ -128,23 +128,21 @@ _KNOWN = (*_METHODS, "authors")
 
 
 def valid_mask(
-    frame_indices: torch.Tensor,
-    fps: float,
+    times: torch.Tensor,
     bounds: Optional[tuple[float, float]] = None,
     step_ok: Optional[torch.Tensor] = None,
 ) -> torch.Tensor:
     """Sampled frames inside the valid interval ``[t_s, t_e]``.
 
     Args:
-        frame_indices: (M,) long source frame numbers.
-        fps: frames per second of the source.
+        times: (M,) seconds at which the sampled frames are shown (``VideoAnalysis.frame_times``).
         bounds: optional ``(start, end)`` in seconds.
         step_ok: optional (M,) bool, frames whose pose is known.
 
     Returns:
         (M,) bool.
     """
-    mask = torch.ones(frame_indices.shape[0], dtype=torch.bool)
+    mask = torch.ones(times.shape[0], dtype=torch.bool)
     if bounds is not None:
         try:
             start, end = (float(b) for b in bounds)
@@ -152,10 +150,9 @@ def valid_mask(
             raise InputError(f"bounds must be (start_seconds, end_seconds), got {bounds!r}") from exc
         if not (np.isfinite(start) and np.isfinite(end)) or start > end:
             raise InputError(f"bounds {bounds!r}: start must not exceed end and both must be finite")
-        times = frame_indices.double() / fps
         mask &= (times >= start) & (times <= end)
         if not mask.any():
-            duration = float(frame_indices[-1]) / fps if len(frame_indices) else 0.0
+            duration = float(times[-1]) if len(times) else 0.0
             raise InputError(f"bounds {bounds!r} hold no sampled frame (sampled span 0-{duration:.2f} s)")
     if step_ok is not None:
         mask &= step_ok

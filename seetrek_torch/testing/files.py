@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 from fractions import Fraction
-from typing import Iterable, Mapping
+from typing import Iterable, Mapping, Sequence
 
 import av
 import torch
@@ -25,6 +25,7 @@ def write_video(
     crf: int = 23,
     pix_fmt: str = "yuv420p",
     options: Mapping[str, str] | None = None,
+    times: Tensor | Sequence[float] | None = None,
 ) -> None:
     """Encode RGB frames to a video file with PyAV, one frame at a time.
 
@@ -37,8 +38,13 @@ def write_video(
         crf: constant rate factor (quality; lower is better and bigger).
         pix_fmt: pixel format of the stream; 4:2:0 formats need even ``H`` and ``W``.
         options: further encoder options, e.g. ``{"preset": "slow"}``.
+        times: the second at which each frame is shown, increasing from 0, to the millisecond (a variable frame
+            rate, as phones record in dim light; ``fps`` is then only the rate the stream declares); None:
+            ``1 / fps`` apart.
     """
     chunks = [frames] if isinstance(frames, Tensor) else frames
+    stamps = None if times is None else _milliseconds(times)
+    written = 0
     with av.open(os.fspath(path), mode="w") as container:
         stream = None
         for chunk in chunks:
@@ -47,14 +53,36 @@ def write_video(
                 raise InputError(f"write_video: frames must be uint8 (T, 3, H, W) RGB, got {describe(chunk)}")
             if stream is None:
                 stream = _open_stream(container, chunk.shape[2], chunk.shape[3], fps, codec, crf, pix_fmt, options)
+                if stamps is not None:  # timestamps to the millisecond, in the encoder and in the container
+                    stream.codec_context.time_base = stream.time_base = _MILLISECOND
             if chunk.shape[2:] != (stream.height, stream.width):
                 raise InputError(f"write_video: every frame must be {stream.height}x{stream.width}, "
                                  f"got {chunk.shape[2]}x{chunk.shape[3]}")
+            if stamps is not None and written + chunk.shape[0] > len(stamps):
+                raise InputError(f"write_video: {len(stamps)} times for more frames than that")
             for image in chunk.permute(0, 2, 3, 1).contiguous().numpy():
-                container.mux(stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")))
+                frame = av.VideoFrame.from_ndarray(image, format="rgb24")
+                if stamps is not None:
+                    frame.pts, frame.time_base = stamps[written], _MILLISECOND
+                container.mux(stream.encode(frame))
+                written += 1
         if stream is None:
             raise InputError(f"write_video: no frames to write to {os.fspath(path)}")
+        if stamps is not None and written != len(stamps):
+            raise InputError(f"write_video: {len(stamps)} times for {written} frames")
         container.mux(stream.encode(None))
+
+
+_MILLISECOND = Fraction(1, 1000)
+
+
+def _milliseconds(times: Tensor | Sequence[float]) -> list[int]:
+    """Frame times in seconds as whole, increasing milliseconds from 0."""
+    stamps = [round(float(t) * 1000) for t in (times.tolist() if isinstance(times, Tensor) else times)]
+    if not stamps or stamps[0] != 0 or any(b <= a for a, b in zip(stamps, stamps[1:])):
+        raise InputError(f"write_video: times must start at 0 and increase by at least a millisecond, "
+                         f"got {describe(times)}")
+    return stamps
 
 
 def _open_stream(container, height: int, width: int, fps: float, codec: str, crf: int, pix_fmt: str,

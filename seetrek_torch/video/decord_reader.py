@@ -125,6 +125,17 @@ class DecordVideo(VideoSource):
             beat()
         return found
 
+    def _times(self) -> Tensor | None:
+        """The start time decord gives each frame, from the first frame's."""
+        reader = self._open()
+        try:
+            starts = torch.from_numpy(reader.get_frame_timestamp(list(range(len(reader))))[:, 0]).double()
+        except self._library.DECORDError:
+            return None
+        if len(starts) > 1 and not bool((starts[1:] > starts[:-1]).all()):
+            return None
+        return starts - starts[0]
+
     def close(self) -> None:
         self._reader = None
 

@@ -77,6 +77,7 @@ class PyAVVideo(VideoSource):
                 raise VideoReadError(f"{path}: no video frame could be decoded")
             count = stream.frames or _count_from_duration(container, stream, float(rate))
             display = display_of(first, stream, path)
+            self._time_base = float(stream.time_base) if stream.time_base else None
         # Frames are converted at their stretched size, then turned by _display (None: shown as stored).
         self._stored_size = (first.height, first.width)
         self._stretched_size = display.stretched_size(first.height, first.width)
@@ -262,6 +263,15 @@ class PyAVVideo(VideoSource):
             self._index_packets()
         timestamps = self._timestamps
         return None not in timestamps and len(set(timestamps)) == len(timestamps)
+
+    def _times(self) -> Tensor | None:
+        """The frames' pts in seconds from the first one's, where they identify the frames in presentation order."""
+        if self._time_base is None or self._pts_are_decode_order or not self._timestamps_identify_frames():
+            return None
+        timestamps = torch.tensor(self._timestamps, dtype=torch.float64)
+        if len(timestamps) > 1 and not bool((timestamps[1:] > timestamps[:-1]).all()):
+            return None  # out of order (Megamind.avi's packed B-frames): no times to trust
+        return (timestamps - timestamps[0]) * self._time_base
 
     def _seekable(self) -> bool:
         """Whether frames can be found by seeking to pts."""

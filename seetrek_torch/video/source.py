@@ -132,6 +132,20 @@ class VideoSource:
             return torch.empty(0, 3, self._info.height, self._info.width, dtype=torch.uint8)
         return torch.stack([found[index] for index in wanted])
 
+    def frame_times(self, indices: Sequence[int] | Tensor) -> Tensor:
+        """When each frame is shown, in seconds from the first: float64 ``(K,)`` for ``(K,)`` frame indices.
+
+        A file's frames are shown at their timestamps, which a phone spaces unevenly (a variable frame rate: it
+        slows down in dim light), so the frame number over ``info.fps`` (the mean rate) can be seconds off.
+        Readers that know every frame's timestamp give those; frames of a tensor, of streams whose timestamps
+        do not order the frames, and frames past the timestamps known are counted at ``info.fps``.
+        """
+        wanted = torch.tensor(index_list(indices, self._info), dtype=torch.long)
+        times = self._times()
+        if times is None or (len(wanted) and int(wanted.max()) >= len(times)):
+            return wanted.double() / self._info.fps
+        return times[wanted]
+
     def close(self) -> None:
         """Release the decoder; reading again reopens it."""
 
@@ -190,6 +204,10 @@ class VideoSource:
         ``concurrent``: other groups of the same read decode at the same time.
         """
         raise NotImplementedError
+
+    def _times(self) -> Tensor | None:
+        """float64 ``(N,)`` seconds from the first frame of every frame, in order, where the reader knows them."""
+        return None
 
     def _set_count(self, num_frames: int) -> None:
         self._info = replace(self._info, num_frames=num_frames)

@@ -1,0 +1,94 @@
+"""Frames at the times players show them: a phone's variable frame rate, read from the stream's timestamps."""
+
+import warnings
+
+import pytest
+import torch
+
+from seetrek_torch import SeeTrek
+from seetrek_torch.errors import InputError
+from seetrek_torch.geometry.intrinsics import default_intrinsics
+from seetrek_torch.hf.timing import keyframe_times
+from seetrek_torch.testing import render_room, smooth_path, write_tum_trajectory, write_video
+from seetrek_torch.video import open_video
+
+# a phone in dim light: 30 frames a second for a second and a half, then 12 (a frame every 1/12 s)
+SLOWED_AT = 45
+TIMES = torch.cat([torch.arange(SLOWED_AT) / 30, SLOWED_AT / 30 + torch.arange(1, 91 - SLOWED_AT) / 12]).double()
+
+
+def _decord_available() -> bool:
+    try:
+        import decord  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+@pytest.fixture(scope="module")
+def walk_frames() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The conftest walk's 90 frames (320x240) with their camera-to-world rotations and centres."""
+    rotations, centers = smooth_path(900)
+    size = (240, 320)
+    frames = render_room(rotations[:90], centers[:90], default_intrinsics(*size).float(), size)
+    return frames, rotations[:90].double(), centers[:90].double()
+
+
+@pytest.fixture(scope="module")
+def slowing_walk(walk_frames, tmp_path_factory):
+    """The walk written with the times of :data:`TIMES` (a variable frame rate), and a TUM file of its true
+    poses at those times."""
+    frames, rotations, centers = walk_frames
+    folder = tmp_path_factory.mktemp("vfr")
+    write_video(frames, folder / "slowing.mp4", fps=30, times=TIMES)
+    write_tum_trajectory(folder / "slowing.txt", TIMES, rotations, centers)
+    return folder / "slowing.mp4", folder / "slowing.txt"
+
+
+@pytest.mark.parametrize("reader", ["pyav", "decord"])
+def test_each_frame_has_the_time_it_is_shown_at(slowing_walk, reader):
+    if reader == "decord" and not _decord_available():
+        pytest.skip("decord is not installed")
+    video, _ = slowing_walk
+    indices = torch.arange(0, 90, 4)
+    with open_video(video, reader=reader) as source:
+        before_any_scan = source.frame_times(indices)
+        scanned = torch.cat([i for i, _ in source.iter_sampled(4)])
+        after_a_scan = source.frame_times(scanned)
+    assert torch.equal(scanned, indices)
+    for times in (before_any_scan, after_a_scan):
+        assert times.dtype == torch.float64 and torch.allclose(times, TIMES[indices], atol=1e-3)
+
+
+def test_a_constant_rate_and_tensors_count_frames_at_the_rate(walk_video, walk_frames):
+    indices = torch.arange(0, 90, 7)
+    with open_video(walk_video) as source:
+        assert torch.allclose(source.frame_times(indices), indices.double() / 30, atol=1e-6)
+    with open_video(walk_frames[0], fps=12.5) as source:
+        assert torch.equal(source.frame_times(indices), indices.double() / 12.5)
+    with open_video(walk_frames[0]) as source, pytest.raises(InputError, match="frame index 90"):
+        source.frame_times(torch.tensor([0, 90]))
+
+
+def test_known_poses_and_bounds_go_by_the_shown_times(built_detector, slowing_walk, walk_frames):
+    """Matched by frame number over the container's mean rate (17.4 a second) the TUM poses would miss the frames
+    after the slowdown by up to a second; by the frames' own times every one is found."""
+    video, tum = slowing_walk
+    _, rotations, centers = walk_frames
+    seetrek = SeeTrek(interval=4, keyframes=4)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no pose is missing
+        analysis = seetrek.analyze(video, poses=tum)
+    frames = analysis.frame_indices
+    assert torch.allclose(analysis.frame_times, TIMES[frames], atol=1e-3)
+    truth = centers[frames] - centers[0]
+    assert torch.allclose(analysis.positions.double(), (rotations[0].T @ truth.T).T, atol=1e-4)
+    # bounds in seconds: after the slowdown the sampled frames are a third of a second apart, six of them here
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # enough frames inside, no fallback to the whole video
+        result = seetrek.encode(video, analysis, "Where am I?", bounds=(2.0, 4.0))
+    shown = TIMES[result.keyframe_indices]
+    assert bool(((shown >= 2.0) & (shown <= 4.0)).all())
+    assert torch.allclose(keyframe_times(result), shown, atol=1e-3)
+    restored = type(analysis).from_dict(analysis.to_dict())
+    assert torch.equal(restored.frame_times, analysis.frame_times)
