@@ -75,8 +75,10 @@ class UniformFrames:
         keyframe_indices: (K,) long source frame numbers.
         prompt: the question alone (there is no spatial information to describe).
         error: why See&Trek failed.
-        fps: frames per second of the source, for the frames' times.
+        fps: frames per second of the source (its mean rate).
         num_frames: frame count of the source.
+        keyframe_times: (K,) float64 seconds at which the frames are shown
+            (:meth:`~seetrek_torch.video.VideoSource.frame_times`).
     """
 
     keyframes: torch.Tensor
@@ -85,6 +87,7 @@ class UniformFrames:
     error: str
     fps: float
     num_frames: int
+    keyframe_times: torch.Tensor
 
     def images(self) -> list[torch.Tensor]:
         """The K frames, each (3, H, W) uint8 (the model order of SeeTrekResult.images, without plots)."""
@@ -105,7 +108,9 @@ def uniform_frames(video: Any, keyframes: int, question: str, error: str = "", b
             raise InputError(f"{info.name}: bounds {tuple(bounds)} hold no frame of the video")
         indices = torch.linspace(first, last, keyframes).round().long().unique()
         frames = source.read(indices.tolist())
-    return UniformFrames(fit_long_side(frames, frame_size), indices, question, error, info.fps, info.num_frames)
+        times = source.frame_times(indices)
+    return UniformFrames(fit_long_side(frames, frame_size), indices, question, error, info.fps, info.num_frames,
+                         times)
 
 
 def _item_name(item: Any, index: int) -> str:

@@ -1,11 +1,14 @@
 """Frames at the times players show them: a phone's variable frame rate, read from the stream's timestamps."""
 
 import warnings
+from pathlib import Path
 
+import av
 import pytest
 import torch
 
 from seetrek_torch import SeeTrek
+from seetrek_torch.collate import uniform_frames
 from seetrek_torch.errors import InputError
 from seetrek_torch.geometry.intrinsics import default_intrinsics
 from seetrek_torch.hf.timing import keyframe_times
@@ -45,25 +48,69 @@ def slowing_walk(walk_frames, tmp_path_factory):
     return folder / "slowing.mp4", folder / "slowing.txt"
 
 
-@pytest.mark.parametrize("reader", ["pyav", "decord"])
+def _readers() -> list[str]:
+    return ["pyav", "decord"] if _decord_available() else ["pyav"]
+
+
+def _trimmed(video: Path, path: Path, first: int) -> Path:
+    """``video`` remuxed to start at its frame ``first``, as a cut without re-encoding makes it: the frames
+    before stay in the file, and the mp4's edit list discards them."""
+    with av.open(str(video)) as source, av.open(str(path), "w") as target:
+        stream = target.add_stream_from_template(source.streams.video[0])
+        packets = [packet for packet in source.demux(source.streams.video[0]) if packet.dts is not None]
+        start = sorted(packet.pts for packet in packets)[first]
+        for packet in packets:
+            packet.pts, packet.dts, packet.stream = packet.pts - start, packet.dts - start, stream
+            target.mux(packet)
+    return path
+
+
+@pytest.mark.parametrize("reader", _readers())
 def test_each_frame_has_the_time_it_is_shown_at(slowing_walk, reader):
-    if reader == "decord" and not _decord_available():
-        pytest.skip("decord is not installed")
     video, _ = slowing_walk
     indices = torch.arange(0, 90, 4)
+    for scan in (None, 4, 1):  # before any scan, after one that skips frames, after one that decodes every frame
+        with open_video(video, reader=reader) as source:
+            if scan is not None:
+                assert torch.equal(torch.cat([i for i, _ in source.iter_sampled(scan)]), torch.arange(0, 90, scan))
+            times = source.frame_times(indices)
+        assert times.dtype == torch.float64 and torch.allclose(times, TIMES[indices], atol=1e-3), scan
+
+
+@pytest.mark.parametrize("reader", _readers())
+def test_a_cut_keeps_the_times_of_the_frames_it_shows(slowing_walk, tmp_path, reader):
+    """decord's own timestamps count the frames an edit list discards: the frames after them would be shifted."""
+    video = _trimmed(slowing_walk[0], tmp_path / "cut.mp4", 30)
     with open_video(video, reader=reader) as source:
-        before_any_scan = source.frame_times(indices)
-        scanned = torch.cat([i for i, _ in source.iter_sampled(4)])
-        after_a_scan = source.frame_times(scanned)
-    assert torch.equal(scanned, indices)
-    for times in (before_any_scan, after_a_scan):
-        assert times.dtype == torch.float64 and torch.allclose(times, TIMES[indices], atol=1e-3)
+        times = source.frame_times(torch.arange(0, 60, 3))
+    assert torch.allclose(times, TIMES[30::3] - TIMES[30], atol=1e-3)
 
 
-def test_a_constant_rate_and_tensors_count_frames_at_the_rate(walk_video, walk_frames):
-    indices = torch.arange(0, 90, 7)
-    with open_video(walk_video) as source:
-        assert torch.allclose(source.frame_times(indices), indices.double() / 30, atol=1e-6)
+def test_frames_a_container_claims_past_its_timestamps_follow_the_last(walk_frames, tmp_path):
+    """Matroska's frame count is estimated from the duration at the mean rate: more than the 45 written here."""
+    video, written = tmp_path / "slowing.mkv", TIMES[::2]  # every other frame: 15, then 6 frames a second
+    write_video(walk_frames[0][::2], video, fps=30, times=written)
+    with open_video(video) as source:
+        claimed = source.info.num_frames
+        times = source.frame_times(torch.arange(claimed))
+    assert claimed > 45 and torch.allclose(times[:45], written, atol=1e-3)
+    assert torch.allclose(times[45:] - times[44], torch.arange(1, claimed - 44).double() / source.info.fps)
+    frames = uniform_frames(video, 4, "Where am I?", bounds=(2.0, 4.0))
+    shown = written[frames.keyframe_indices]
+    assert bool(((shown >= 2.0) & (shown <= 4.0)).all()) and torch.allclose(frames.keyframe_times, shown, atol=1e-3)
+    assert torch.allclose(keyframe_times(frames), shown, atol=1e-3)
+
+
+@pytest.mark.parametrize("reader", _readers())
+def test_a_constant_rate_and_tensors_count_frames_at_the_rate(walk_video, walk_frames, tmp_path, reader):
+    """Exactly frame / fps: pts in a time base of 1/15360 s or in Matroska's milliseconds put frames a last bit
+    or half a millisecond off it, and a frame that lies on a bound would change sides."""
+    indices = torch.arange(0, 90, 3)
+    matroska = tmp_path / "walk.mkv"
+    write_video(walk_frames[0], matroska, fps=30)
+    for video in (walk_video, matroska):
+        with open_video(video, reader=reader) as source:
+            assert torch.equal(source.frame_times(indices), indices.double() / 30), video.name
     with open_video(walk_frames[0], fps=12.5) as source:
         assert torch.equal(source.frame_times(indices), indices.double() / 12.5)
     with open_video(walk_frames[0]) as source, pytest.raises(InputError, match="frame index 90"):

@@ -87,7 +87,7 @@ def analyses(draw) -> VideoAnalysis:
 
 
 def assert_same_analysis(a: VideoAnalysis, b: VideoAnalysis) -> None:
-    for name in ("frame_indices", "positions", "rotations", "step_status", "intrinsics"):
+    for name in ("frame_indices", "positions", "rotations", "step_status", "intrinsics", "frame_times"):
         x, y = getattr(a, name), getattr(b, name)
         assert x.dtype == y.dtype and x.shape == y.shape and torch.equal(x, y), name
     assert a.class_sets == b.class_sets and (a.fps, a.num_frames, a.size) == (b.fps, b.num_frames, b.size)

@@ -124,7 +124,7 @@ def _tum(path: Path, times: torch.Tensor, fps: float) -> torch.Tensor:
         worst = int(gap.argmax())
         raise InputError(f"poses {path}: no pose within {tolerance:.3f} s of the sampled frame at "
                          f"{float(times[worst]):.3f} s (nearest {float(stamps[nearest[worst]]):.3f} s); timestamps "
-                         f"must be seconds from the video's start, covering {float(times[0]):.2f}-{float(times[-1]):.2f} s")
+                         f"must be seconds from the video's first frame, covering {float(times[0]):.2f}-{float(times[-1]):.2f} s")
     picked = table[nearest]
     xyzw = picked[:, 4:8]
     matrices = torch.eye(4, dtype=torch.float64).repeat(len(picked), 1, 1)

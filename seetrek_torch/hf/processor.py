@@ -94,7 +94,8 @@ class SeeTrekProcessor:
 
     Where the keyframes go in as a video, the processor gets their true times: ``video_metadata`` (the source
     fps, the keyframes' source frame numbers, the source's length) with ``do_sample_frames=False``, so that
-    Qwen3-VL writes each keyframe's timestamp, and a ``second_per_grid_ts`` output (Qwen2.5-VL's seconds per
+    Qwen3-VL writes each keyframe's timestamp (from its frame number at the mean rate: the metadata cannot
+    carry a variable frame rate's uneven times), and a ``second_per_grid_ts`` output (Qwen2.5-VL's seconds per
     temporal patch) is set from the keyframes' times (:func:`~seetrek_torch.hf.timing.seconds_per_temporal_patch`).
 
     Args:

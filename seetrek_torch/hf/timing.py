@@ -22,13 +22,12 @@ def _source(result: Any) -> tuple[float, int]:
 
 def keyframe_times(result: Any, repeat: int = 1) -> torch.Tensor:
     """(K * repeat,) float64 seconds of the frames of the keyframes' video block, each keyframe ``repeat`` times:
-    the times they are shown at (``VideoAnalysis.frame_times``) where the result has its analysis, else their
-    frame numbers at the source's frame rate."""
+    the times they are shown at (``VideoAnalysis.frame_times``, ``UniformFrames.keyframe_times``)."""
     analysis = getattr(result, "analysis", None)
-    if analysis is not None:
-        times = analysis.frame_times[torch.searchsorted(analysis.frame_indices, result.keyframe_indices)]
+    if analysis is None:  # the plain-frames fallback
+        times = result.keyframe_times
     else:
-        times = result.keyframe_indices.double() / _source(result)[0]
+        times = analysis.frame_times[torch.searchsorted(analysis.frame_indices, result.keyframe_indices)]
     return times.repeat_interleave(repeat)
 
 

@@ -78,6 +78,7 @@ class DecordVideo(VideoSource):
         self._path = path
         self._library = decord
         self._reader = None
+        self._timing: PyAVVideo | None = None  # opened for the frames' timestamps, on first use
         reader = self._open()
         try:
             first = reader.next().asnumpy()
@@ -126,15 +127,12 @@ class DecordVideo(VideoSource):
         return found
 
     def _times(self) -> Tensor | None:
-        """The start time decord gives each frame, from the first frame's."""
-        reader = self._open()
-        try:
-            starts = torch.from_numpy(reader.get_frame_timestamp(list(range(len(reader))))[:, 0]).double()
-        except self._library.DECORDError:
-            return None
-        if len(starts) > 1 and not bool((starts[1:] > starts[:-1]).all()):
-            return None
-        return starts - starts[0]
+        """The timestamps PyAV reads: decord's own table holds the packets an mp4 edit list discards, whose
+        times then shift every frame's (up to 0.5 s on a trimmed file of a variable rate); decord's frame i
+        is the i-th shown, as PyAV's is."""
+        if self._timing is None:
+            self._timing = PyAVVideo(self._path, threads=1)
+        return self._timing._times()
 
     def close(self) -> None:
         self._reader = None

@@ -265,13 +265,11 @@ class PyAVVideo(VideoSource):
         return None not in timestamps and len(set(timestamps)) == len(timestamps)
 
     def _times(self) -> Tensor | None:
-        """The frames' pts in seconds from the first one's, where they identify the frames in presentation order."""
+        """``(N,)`` the frames' pts in seconds from the first one's, where they identify the frames."""
         if self._time_base is None or self._pts_are_decode_order or not self._timestamps_identify_frames():
             return None
-        timestamps = torch.tensor(self._timestamps, dtype=torch.float64)
-        if len(timestamps) > 1 and not bool((timestamps[1:] > timestamps[:-1]).all()):
-            return None  # out of order (Megamind.avi's packed B-frames): no times to trust
-        return (timestamps - timestamps[0]) * self._time_base
+        timestamps = torch.tensor(self._timestamps, dtype=torch.long)
+        return (timestamps - timestamps[0]).double() * self._time_base
 
     def _seekable(self) -> bool:
         """Whether frames can be found by seeking to pts."""

@@ -18,6 +18,8 @@ from .watchdog import first_item, watched
 
 _T = TypeVar("_T")
 
+STEADY_S = 0.001  # timestamps this close to frame / fps are a constant rate (Matroska rounds them to 1 ms)
+
 
 @dataclass(frozen=True)
 class VideoInfo:
@@ -133,18 +135,33 @@ class VideoSource:
         return torch.stack([found[index] for index in wanted])
 
     def frame_times(self, indices: Sequence[int] | Tensor) -> Tensor:
-        """When each frame is shown, in seconds from the first: float64 ``(K,)`` for ``(K,)`` frame indices.
+        """When frames are shown, in seconds from the first frame.
 
         A file's frames are shown at their timestamps, which a phone spaces unevenly (a variable frame rate: it
-        slows down in dim light), so the frame number over ``info.fps`` (the mean rate) can be seconds off.
-        Readers that know every frame's timestamp give those; frames of a tensor, of streams whose timestamps
-        do not order the frames, and frames past the timestamps known are counted at ``info.fps``.
+        slows down in dim light), so there the frame number over ``info.fps`` (the mean rate) can be a second
+        off. Where the reader knows the timestamps, a frame gets its own; one past them (a container that
+        claims more frames than it holds) follows the last at ``info.fps``. Timestamps that all lie within
+        :data:`STEADY_S` of ``frame / fps`` are a constant rate, rounded to the container's time base: those
+        frames get exactly ``frame / fps``, as do a tensor's and those of a stream whose timestamps do not
+        order its frames.
+
+        Args:
+            indices: ``(K,)`` frame indices in ``[0, info.num_frames)``.
+
+        Returns:
+            float64 ``(K,)`` seconds.
         """
         wanted = torch.tensor(index_list(indices, self._info), dtype=torch.long)
-        times = self._times()
-        if times is None or (len(wanted) and int(wanted.max()) >= len(times)):
-            return wanted.double() / self._info.fps
-        return times[wanted]
+        counted = wanted.double() / self._info.fps
+        self._check_usable()
+        times = first_item(self._watched(lambda: iter((self._times(),))))
+        if times is None or len(times) == 0 or not bool((times[1:] > times[:-1]).all()):
+            return counted
+        steady = torch.arange(len(times), dtype=torch.float64) / self._info.fps
+        if float((times - steady).abs().max()) <= STEADY_S:
+            return counted
+        last = len(times) - 1
+        return times[wanted.clamp(max=last)] + (wanted - last).clamp(min=0).double() / self._info.fps
 
     def close(self) -> None:
         """Release the decoder; reading again reopens it."""
@@ -206,7 +223,8 @@ class VideoSource:
         raise NotImplementedError
 
     def _times(self) -> Tensor | None:
-        """float64 ``(N,)`` seconds from the first frame of every frame, in order, where the reader knows them."""
+        """float64 ``(N,)`` timestamps in seconds from the first frame's, of the frames in the order shown, where
+        the reader knows them (None: it does not)."""
         return None
 
     def _set_count(self, num_frames: int) -> None:
