@@ -596,6 +596,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--spec", type=json.loads, help=argparse.SUPPRESS)
     parser.add_argument("--worker-out", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     if args.fast_overrides is None and not args.worker:
         # The fast profile (every 8th frame, the detector at 320, a quarter of the odometry's pixels); what
         # it costs in class sets and keyframes is what the agreement columns report. Imported here so
@@ -672,36 +673,41 @@ def main(argv: list[str] | None = None) -> int:
     machine = _machine(args.kernels)
     job_kernels = {name: found[0]["kernels"] for name, found in runs.items() if "kernels" in found[0]}
     frames, size = first.get("frames"), tuple(video.get("size") or args.size)
-    print(f"\n{Path(video['path']).name}: {frames} frames, {size[1]}x{size[0]}, N={paper.interval}, K={paper.keyframes}, "
-          f"{args.runs} run(s); fast profile {json.dumps(args.fast_overrides)}; load average {load_start[0]:.1f} "
-          f"at the start on {os.cpu_count()} cores")
-    print(f"CPU: {machine['cpu']['model']}, {machine['cpu']['cores']} cores, flags {' '.join(machine['cpu']['flags'])}; "
-          f"kernels {args.kernels}: {json.dumps(job_kernels)}")
-    print(table(results, floor, agreement, args.runs))
-    print("\nratios and issue 4 targets:")
-    print("\n".join(targets(results, ratio, agreement, size)))
+    cpu = machine["cpu"]
+    numbers = f" family {cpu['family']} model {cpu['model_number']}" if cpu.get("family") is not None else ""
+    changed = " with uncommitted changes" if source_start["uncommitted_changes"] else ""
+    report = [f"python benchmarks/bench_pipeline.py {' '.join(args.argv)}, commit {source_start['commit']}{changed}",
+              f"{Path(video['path']).name}: {frames} frames, {size[1]}x{size[0]}, N={paper.interval}, "
+              f"K={paper.keyframes}, {args.runs} run(s); fast profile {json.dumps(args.fast_overrides)}; load average "
+              f"{load_start[0]:.1f} at the start on {os.cpu_count()} cores",
+              f"CPU: {cpu['model']}{numbers}, {cpu['cores']} cores, flags {' '.join(cpu['flags'])}; "
+              f"kernels {args.kernels}: {json.dumps(job_kernels)}",
+              table(results, floor, agreement, args.runs),
+              "", "ratios and issue 4 targets:", *targets(results, ratio, agreement, size)]
     if ref and ref.get("keyframes_as_called") != ref.get("keyframes"):
-        print(f"\nnote: their call site passes the number of detected frames ({ref.get('detected')}) as max_frame, "
-              f"which restricts the reference's keyframes to the first {ref.get('detected')} source frames: "
-              f"{ref.get('keyframes_as_called')} instead of {ref.get('keyframes')}")
+        report += ["", f"note: their call site passes the number of detected frames ({ref.get('detected')}) as "
+                   f"max_frame, which restricts the reference's keyframes to the first {ref.get('detected')} source "
+                   f"frames: {ref.get('keyframes_as_called')} instead of {ref.get('keyframes')}"]
     if explained:
-        print("\nwhy keyframes differ:")
         on_theirs = explained["vs_reference_keyframes"]
-        print(f"  our Balanced-TopK on the reference's detections: {on_theirs['matched']}/{on_theirs['of']} of the "
-              f"reference's keyframes (the selection rules alone)")
+        report += ["", "why keyframes differ:",
+                   f"  our Balanced-TopK on the reference's detections: {on_theirs['matched']}/{on_theirs['of']} of "
+                   f"the reference's keyframes (the selection rules alone)"]
         for name in ("ours paper", "ours fast"):
             if name in explained:
                 row = explained[name]
                 same = row["vs_our_selection_on_reference_detections"]
-                print(f"  {name}: class sets equal to Ultralytics' on {100 * row['class_sets_equal_share']:.0f}% of "
-                      f"{row['frames_compared']} frames (mean Jaccard {row['mean_frame_jaccard']:.2f}); keyframes "
-                      f"{same['matched']}/{same['of']} of our rule on their detections (the detectors alone)")
+                report.append(f"  {name}: class sets equal to Ultralytics' on {100 * row['class_sets_equal_share']:.0f}% "
+                              f"of {row['frames_compared']} frames (mean Jaccard {row['mean_frame_jaccard']:.2f}); "
+                              f"keyframes {same['matched']}/{same['of']} of our rule on their detections (the "
+                              f"detectors alone)")
     source_end = source_state()
     if source_end["sources_sha256"] != source_start["sources_sha256"]:
-        print(f"\nWARNING: seetrek_torch/ changed during the run ({source_start} -> {source_end}): jobs measured "
-              "different code")
+        report += ["", f"WARNING: seetrek_torch/ changed during the run ({source_start} -> {source_end}): jobs "
+                   "measured different code"]
     total_s = time.perf_counter() - started
-    print(f"\ntotal {total_s:.0f} s, load average {os.getloadavg()[0]:.1f} at the end")
+    report += ["", f"total {total_s:.0f} s, load average {os.getloadavg()[0]:.1f} at the end"]
+    print("\n".join(report))
     document = {
         "settings": {"runs": args.runs, "smoke": args.smoke, "interval": paper.interval, "keyframes": paper.keyframes,
                      "fast_overrides": args.fast_overrides, "fast_config": {k: getattr(fast, k) for k in args.fast_overrides},
@@ -721,7 +727,8 @@ def main(argv: list[str] | None = None) -> int:
     }
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(document, indent=1) + "\n")
-    print(f"wrote {args.json}", file=sys.stderr)
+    args.json.with_suffix(".txt").write_text("\n".join(report) + "\n")
+    print(f"wrote {args.json} and {args.json.with_suffix('.txt').name}", file=sys.stderr)
     return 0
 
 

@@ -27,6 +27,8 @@ def _smoke_run(script: str, tmp_path: Path, timeout: float) -> tuple[str, dict]:
 def test_pipeline_benchmark_smoke_run(tmp_path, built_detector):
     printed, data = _smoke_run("bench_pipeline", tmp_path, timeout=900)
     assert "reference / ours paper" in printed
+    assert printed.startswith("python benchmarks/bench_pipeline.py --smoke") and "commit" in printed.splitlines()[0]
+    assert (tmp_path / "bench_pipeline.txt").read_text().strip() == printed.strip()  # the report beside the JSON
     assert set(data) >= {"settings", "environment", "video", "results", "floor", "ratios", "agreement", "runs", "total_s"}
     rows = data["results"]
     assert {"reference", "ours paper", "ours fast"} <= set(rows)
