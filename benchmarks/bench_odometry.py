@@ -619,7 +619,8 @@ def main_real(args: argparse.Namespace) -> int:
         print(f"bench_odometry --real: {exc}", file=sys.stderr)
         return 2
     results = run_real(args)
-    results = {"settings": {"argv": args.argv, "real": True, "clips": args.clip_names, "frames": args.frames, "smoke": args.smoke,
+    results = {"settings": {"argv": args.argv, "real": True, "clips": args.clip_names, "frames": args.frames,
+                            "smoke": args.smoke,
                             "methods": args.real_methods, "static_drift_deg": STATIC_DRIFT_DEG,
                             "reverse_ratio": REVERSE_RATIO, "est_zero": EST_ZERO},
                "environment": environment(),

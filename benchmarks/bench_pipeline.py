@@ -697,7 +697,8 @@ def main(argv: list[str] | None = None) -> int:
             if name in explained:
                 row = explained[name]
                 same = row["vs_our_selection_on_reference_detections"]
-                report.append(f"  {name}: class sets equal to Ultralytics' on {100 * row['class_sets_equal_share']:.0f}% "
+                share = 100 * row["class_sets_equal_share"]
+                report.append(f"  {name}: class sets equal to Ultralytics' on {share:.0f}% "
                               f"of {row['frames_compared']} frames (mean Jaccard {row['mean_frame_jaccard']:.2f}); "
                               f"keyframes {same['matched']}/{same['of']} of our rule on their detections (the "
                               f"detectors alone)")

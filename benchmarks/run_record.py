@@ -33,8 +33,8 @@ def cpu_kind(cpu: dict) -> str:
         words.append(re.sub(r"[^a-z]+", "", word))
     name = "-".join(w for w in words if w)[:40] or "cpu"
     flags = set(cpu["flags"])
-    unit = next((unit for unit, flag in (("amx", "amx_tile"), ("avx512", "avx512f"), ("avx2", "avx2")) if flag in flags),
-                None)
+    units = (("amx", "amx_tile"), ("avx512", "avx512f"), ("avx2", "avx2"))
+    unit = next((unit for unit, flag in units if flag in flags), None)
     return f"{name}-{unit}" if unit else name
 
 

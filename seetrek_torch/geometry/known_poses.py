@@ -1,11 +1,11 @@
 """Camera poses given with a video (ScanNet, ARKitScenes, TUM-style scans record them): read and checked.
 
 Three forms, camera-to-world 4x4 in metres: a TUM trajectory file (``timestamp tx ty tz qx qy qz qw`` per
-line, timestamps in seconds from the video's first frame, matched to the times the frames are shown at), a ``(T, 4, 4)`` tensor
-with one pose per source frame, or a folder of per-frame 4x4 text files named by frame number (ScanNet's
-``pose/0.txt``, ``pose/1.txt``, ...). A pose that is not finite or not rigid (ScanNet writes ``-inf``
-where its tracking failed) leaves its frame without a pose, with a warning; the poses come out relative to
-the first frame that has one, the world of :class:`~seetrek_torch.pipeline.results.VideoAnalysis`.
+line, timestamps in seconds from the video's first frame, matched to the times the frames are shown at), a
+``(T, 4, 4)`` tensor with one pose per source frame, or a folder of per-frame 4x4 text files named by frame
+number (ScanNet's ``pose/0.txt``, ``pose/1.txt``, ...). A pose that is not finite or not rigid (ScanNet writes
+``-inf`` where its tracking failed) leaves its frame without a pose, with a warning; the poses come out
+relative to the first frame that has one, the world of :class:`~seetrek_torch.pipeline.results.VideoAnalysis`.
 """
 
 from __future__ import annotations
@@ -124,7 +124,8 @@ def _tum(path: Path, times: torch.Tensor, fps: float) -> torch.Tensor:
         worst = int(gap.argmax())
         raise InputError(f"poses {path}: no pose within {tolerance:.3f} s of the sampled frame at "
                          f"{float(times[worst]):.3f} s (nearest {float(stamps[nearest[worst]]):.3f} s); timestamps "
-                         f"must be seconds from the video's first frame, covering {float(times[0]):.2f}-{float(times[-1]):.2f} s")
+                         f"must be seconds from the video's first frame, covering "
+                         f"{float(times[0]):.2f}-{float(times[-1]):.2f} s")
     picked = table[nearest]
     xyzw = picked[:, 4:8]
     matrices = torch.eye(4, dtype=torch.float64).repeat(len(picked), 1, 1)
