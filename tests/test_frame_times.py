@@ -86,19 +86,23 @@ def test_a_cut_keeps_the_times_of_the_frames_it_shows(slowing_walk, tmp_path, re
     assert torch.allclose(times, TIMES[30::3] - TIMES[30], atol=1e-3)
 
 
-def test_frames_a_container_claims_past_its_timestamps_follow_the_last(walk_frames, tmp_path):
-    """Matroska's frame count is estimated from the duration at the mean rate: more than the 45 written here."""
-    video, written = tmp_path / "slowing.mkv", TIMES[::2]  # every other frame: 15, then 6 frames a second
-    write_video(walk_frames[0][::2], video, fps=30, times=written)
-    with open_video(video) as source:
-        claimed = source.info.num_frames
-        times = source.frame_times(torch.arange(claimed))
-    assert claimed > 45 and torch.allclose(times[:45], written, atol=1e-3)
-    assert torch.allclose(times[45:] - times[44], torch.arange(1, claimed - 44).double() / source.info.fps)
-    frames = uniform_frames(video, 4, "Where am I?", bounds=(2.0, 4.0))
-    shown = written[frames.keyframe_indices]
-    assert bool(((shown >= 2.0) & (shown <= 4.0)).all()) and torch.allclose(frames.keyframe_times, shown, atol=1e-3)
-    assert torch.allclose(keyframe_times(frames), shown, atol=1e-3)
+@pytest.mark.parametrize("reader", _readers())
+def test_files_count_the_frames_they_show(walk_frames, slowing_walk, tmp_path, reader):
+    """Matroska states no count, and one estimated from its duration at the declared rate was 155 for the 45
+    frames here; a cut mp4 states the frames its edit list discards too (90 for the 60 it shows). Counted by
+    their packets, the uniform fallback finds its frames in both, at their times."""
+    matroska, written = tmp_path / "slowing.mkv", TIMES[::2]  # every other frame: 15, then 6 frames a second
+    write_video(walk_frames[0][::2], matroska, fps=30, times=written)
+    cut, shown = _trimmed(slowing_walk[0], tmp_path / "cut.mp4", 30), TIMES[30:] - TIMES[30]
+    for video, times, count in ((matroska, written, 45), (cut, shown, 60)):
+        with open_video(video, reader=reader) as source:
+            assert source.info.num_frames == count, video.name
+        frames = uniform_frames(video, 4, "Where am I?", bounds=(2.0, 4.0), reader=reader)
+        at = times[frames.keyframe_indices]
+        assert bool(((at >= 2.0) & (at <= 4.0)).all()) and torch.allclose(frames.keyframe_times, at, atol=1e-3)
+        assert torch.allclose(keyframe_times(frames), at, atol=1e-3)
+        with open_video(video, reader=reader) as source:
+            assert torch.equal(frames.keyframes, source.read(frames.keyframe_indices))
 
 
 @pytest.mark.parametrize("reader", _readers())

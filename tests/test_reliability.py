@@ -10,7 +10,6 @@ import textwrap
 import threading
 import time
 import warnings
-from fractions import Fraction
 from pathlib import Path
 
 import av
@@ -65,19 +64,10 @@ def remux_faststart(source: Path, target: Path) -> None:
                 copy.mux(packet)
 
 
-def write_variable_rate(frames: torch.Tensor, path: Path) -> None:
-    """Frames 50 ms and 20 ms apart in alternating runs of ten (a phone's variable frame rate)."""
-    with av.open(str(path), "w") as container:
-        stream = container.add_stream("libx264", rate=30)
-        stream.width, stream.height, stream.pix_fmt = frames.shape[3], frames.shape[2], "yuv420p"
-        stream.codec_context.time_base = Fraction(1, 1000)
-        pts = 0
-        for number, image in enumerate(frames.permute(0, 2, 3, 1).numpy()):
-            frame = av.VideoFrame.from_ndarray(image, format="rgb24")
-            frame.pts, frame.time_base = pts, Fraction(1, 1000)
-            pts += 20 if (number // 10) % 2 else 50
-            container.mux(stream.encode(frame))
-        container.mux(stream.encode(None))
+def variable_rate_times(count: int) -> torch.Tensor:
+    """(count,) seconds of frames 50 ms and 20 ms apart in alternating runs of ten (a phone's variable frame rate)."""
+    steps = torch.tensor([0.02 if (number // 10) % 2 else 0.05 for number in range(count - 1)], dtype=torch.float64)
+    return torch.cat([torch.zeros(1, dtype=torch.float64), steps.cumsum(0)])
 
 
 def over_report_duration(source: Path, target: Path) -> None:
@@ -112,7 +102,7 @@ def corpus(room_frames, tmp_path_factory) -> dict:
     data = (folder / "faststart.mp4").read_bytes()
     (folder / "cut_mid_stream.mp4").write_bytes(data[: len(data) // 2])
     over_report_duration(Path(video("walk.mkv", walk)), folder / "over_reported.mkv")
-    write_variable_rate(walk, folder / "vfr.mp4")
+    write_video(walk, folder / "vfr.mp4", times=variable_rate_times(len(walk)))
     big = F.interpolate(walk[:6].float(), size=(2160, 3840), mode="bilinear").round().byte()
     odd = F.interpolate(walk[:20].float(), size=(479, 641), mode="bilinear").round().byte()
     videos = {
@@ -183,6 +173,8 @@ def test_corpus_details(corpus_run):
     assert analysis["over_reported_count"].num_frames == 60  # not the 600 its header implies
     assert analysis["4k"].size == (2160, 3840) and analysis["odd_size_641x479"].size == (479, 641)
     assert analysis["variable_frame_rate"].num_frames == 60
+    vfr = analysis["variable_frame_rate"]
+    assert torch.allclose(vfr.frame_times, variable_rate_times(60)[vfr.frame_indices], atol=1e-3)
     assert not analysis["all_black"].step_ok[1:].any()  # nothing to track: every pose held
     assert analysis["static_camera"].positions.abs().max() < 1e-6
     assert analysis["pure_rotation_pan"].positions.abs().max() < 1e-6  # rotation only: the centre holds

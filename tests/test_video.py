@@ -193,6 +193,8 @@ def test_av1_falls_back_to_pyav(frames, tmp_path):
 
 
 def test_truncated_file_reports_the_decoded_count(frames, tmp_path):
+    """Matroska states no frame count: its frames are counted by their packets, not estimated from the duration
+    its header states (the whole file's, 2 * NUM_FRAMES frames)."""
     full = tmp_path / "full.mkv"
     write_video(torch.cat([frames, frames.flip(0)]), full, crf=30)
     data = full.read_bytes()
@@ -202,11 +204,9 @@ def test_truncated_file_reports_the_decoded_count(frames, tmp_path):
         warnings.simplefilter("ignore")  # the decoder may warn about the cut-off packet
         with open_video(truncated) as source:
             claimed = source.info.num_frames
-            with pytest.raises(InputError, match="could not be decoded"):
-                source.read([claimed - 1])  # the container claims it, the file does not hold it
             indices, _ = scan(source, 4)
             decoded = source.info.num_frames
-            assert claimed == 2 * NUM_FRAMES and 0 < decoded < claimed
+            assert 0 < decoded <= claimed < 2 * NUM_FRAMES and claimed - decoded <= 1
             assert indices[-1] <= decoded - 1 < indices[-1] + 4
             with pytest.raises(InputError, match="out of range"):
                 source.read([decoded])

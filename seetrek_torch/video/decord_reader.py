@@ -6,7 +6,9 @@ ratio, so files not shown as stored are read with PyAV (a file decord reads righ
 decode more to open). Its reads by index land on neighbouring frames of streams with B-frames that carry
 decode timestamps as pts, so those are read with PyAV too (which costs a file with B-frames demuxing a
 packet or two more to open, and one whose pts look like decode timestamps decoding its first 16 frames).
-decord's reads land a frame off on ``Megamind.avi`` too, which is not looked for.
+decord's reads land a frame off on ``Megamind.avi`` too, which is not looked for. An mp4 cut without
+re-encoding keeps the frames before the cut, which its edit list discards: decord counts them and, past the
+frames shown, returns neighbours "recovered" in their place, so such files are read with PyAV too.
 """
 
 from __future__ import annotations
@@ -41,13 +43,16 @@ def decord_unless_turned(path: str, threads: int | None) -> VideoSource:
     first frame up to the first pts lower than one before it (the next packet or two; every packet of such
     a file, and then decoding its first frames to see their pts come out of order: a stream that may
     reorder but used no B-frame keeps decord).
+
+    A cut file: packets its edit list discards come before the first frame shown, which is decoded anyway.
     """
     try:
         with av.open(path) as container:
             stream = container.streams.video[0]
             stream.thread_count = 1
-            packets, timestamps, first = demux(container), [], None
+            packets, timestamps, first, cut = demux(container), [], None, False
             for packet in packets:  # container.decode(stream), noting the pts of the frames' packets
+                cut = cut or bool(packet.is_discard)
                 if packet.size and not packet.is_discard:
                     timestamps.append(packet.pts)
                 frames = packet.decode()
@@ -63,8 +68,8 @@ def decord_unless_turned(path: str, threads: int | None) -> VideoSource:
                 container.streams.video[0].thread_count = 1
                 misordered = pts_decrease(itertools.islice(container.decode(video=0), CHECKED_FRAMES))
     except (av.FFmpegError, UnicodeDecodeError, IndexError):  # decord reports what it makes of the file
-        display, misordered = Display(), False
-    return DecordVideo(path) if display.is_plain and not misordered else PyAVVideo(path, threads)
+        display, misordered, cut = Display(), False, False
+    return DecordVideo(path) if display.is_plain and not (misordered or cut) else PyAVVideo(path, threads)
 
 
 class DecordVideo(VideoSource):
@@ -127,9 +132,9 @@ class DecordVideo(VideoSource):
         return found
 
     def _times(self) -> Tensor | None:
-        """The timestamps PyAV reads: decord's own table holds the packets an mp4 edit list discards, whose
-        times then shift every frame's (up to 0.5 s on a trimmed file of a variable rate); decord's frame i
-        is the i-th shown, as PyAV's is."""
+        """The timestamps PyAV reads, one reading of them for both readers (decord's own table would also hold
+        the packets an edit list discards, though such files are read with PyAV); decord's frame i is the
+        i-th shown, as PyAV's is."""
         if self._timing is None:
             self._timing = PyAVVideo(self._path, threads=1)
         return self._timing._times()

@@ -75,7 +75,6 @@ class PyAVVideo(VideoSource):
             first = next(self._decode(container), None)
             if first is None:
                 raise VideoReadError(f"{path}: no video frame could be decoded")
-            count = stream.frames or _count_from_duration(container, stream, float(rate))
             display = display_of(first, stream, path)
             self._time_base = float(stream.time_base) if stream.time_base else None
         # Frames are converted at their stretched size, then turned by _display (None: shown as stored).
@@ -87,7 +86,12 @@ class PyAVVideo(VideoSource):
         self._grey_faithful: dict[tuple, bool] = {}  # by format, colour tags and grey size, see _grey
         name = os.path.basename(path)
         height, width = display.shown_size(*self._stored_size)
-        super().__init__(VideoInfo(float(rate), count or self._demux_count(), height, width, name))
+        # The frames are counted by their packets (the demux that scans and reads need anyway): a count that
+        # the container states includes the packets an mp4 edit list discards (a cut of 90 frames that shows
+        # 60 says 90), and one estimated from the stated duration at the declared rate is wrong at a variable
+        # rate (45 frames written at 15 and then 6 a second in Matroska, declared 30: 155)
+        self._index_packets()
+        super().__init__(VideoInfo(float(rate), len(self._timestamps), height, width, name))
 
     def _open(self, one_thread: bool = False) -> av.container.InputContainer:
         """Open the file with threaded decoding of its first video stream (one FFmpeg thread if ``one_thread``)."""
@@ -172,11 +176,6 @@ class PyAVVideo(VideoSource):
             return rgb, self._grey(frame, rgb, grey_size, to_grey)
 
         return convert
-
-    def _demux_count(self) -> int:
-        """Frame count from the packets, for containers that state neither count nor duration."""
-        with self._open() as container:
-            return sum(1 for packet in demux(container) if packet.size)
 
     def _scan(self, interval: int, grey_size: tuple[int, int] | None) -> Iterator[tuple[int, Tensor, Tensor | None]]:
         after = -1  # frames up to this index were yielded already
@@ -444,14 +443,3 @@ def _planar_conversion_is_exact(frame: av.VideoFrame) -> bool:
         return torch.equal(packed, _planar_rgb(probe, VideoReformatter()))
     except (av.FFmpegError, ValueError, TypeError):  # formats FFmpeg cannot allocate or convert to planes
         return False
-
-
-def _count_from_duration(container: av.container.InputContainer, stream: av.video.VideoStream, fps: float) -> int:
-    """Frame count estimated from the stated duration (0 if none), for containers like MKV that state no count."""
-    if stream.duration is not None and stream.time_base is not None:
-        seconds = float(stream.duration * stream.time_base)
-    elif container.duration is not None:
-        seconds = container.duration / av.time_base
-    else:
-        return 0
-    return max(round(seconds * fps), 0)

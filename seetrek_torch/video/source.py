@@ -27,7 +27,8 @@ class VideoInfo:
 
     Attributes:
         fps: frames per second (30 for a tensor unless given).
-        num_frames: frame count; the container's claim until a full scan, the decoded count after it.
+        num_frames: frame count; the container's claim until a full scan (PyAV: its frame packets that are
+            shown, counted on opening; decord: the count it states), the decoded count after it.
         height: frame height in pixels, as shown (after the display matrix and sample aspect ratio).
         width: frame width in pixels, as shown.
         name: file name, or ``"tensor"``.
