@@ -406,15 +406,40 @@ def detector_job(config) -> str:
     return f"detector {config.detector_size} N={config.interval}{stride}"
 
 
+PROBE_STEPS = 2_000_000  # ~0.1-0.2 s of one core on these machines
+SLOW_PROBE = 1.3  # a job whose probe took this many times the median probe ran in a slow stretch
+
+
+def speed_probe_ms() -> float:
+    """Milliseconds of a fixed pure-Python loop on one core. Run just before each job, it shows the stretches
+    in which the machine runs slower at the same load (other guests on its host): NOTES.md entry 44."""
+    start, total = time.perf_counter(), 0
+    for step in range(PROBE_STEPS):
+        total += step * step
+    return 1000 * (time.perf_counter() - start)
+
+
+def slow_stretches(runs: dict[str, list[dict[str, Any]]]) -> list[str]:
+    """The report's lines on the speed probe: its spread, and the runs that met a slow stretch."""
+    probes = [run["probe_ms"] for found in runs.values() for run in found]
+    median = statistics.median(probes)
+    slow = [f"{name} run {number + 1} ({run['probe_ms'] / median:.2f}x)" for name, found in runs.items()
+            for number, run in enumerate(found) if run["probe_ms"] > SLOW_PROBE * median]
+    return [f"speed probe before each job (a fixed pure-Python loop on one core): median {median:.0f} ms, "
+            f"{min(probes):.0f}-{max(probes):.0f} ms; over {SLOW_PROBE}x the median: {', '.join(slow) or 'none'}"]
+
+
 def run_job(kind: str, spec: dict[str, Any], env: dict[str, str], folder: Path) -> dict[str, Any]:
     out = folder / "job.json"
     out.unlink(missing_ok=True)
+    probe = speed_probe_ms()
     command = [sys.executable, str(Path(__file__).resolve()), "--worker", kind, "--spec", json.dumps(spec),
                "--worker-out", str(out)]
     done = subprocess.run(command, env=env, capture_output=True, text=True)
     if done.returncode != 0 or not out.exists():
         raise RuntimeError(f"{kind} job failed (exit {done.returncode}):\n{done.stderr[-3000:]}")
     result = json.loads(out.read_text())
+    result["probe_ms"] = probe
     if kind == "reference":
         reference_keyframes(result, spec["keyframes"])
     return result
@@ -427,7 +452,8 @@ def summarize(runs: list[dict[str, Any]]) -> dict[str, Any]:
     summary = {"wall_s": statistics.median(run["wall_s"] for run in runs),
                "cpu_s": statistics.median(run["cpu_s"] for run in runs),
                "peak_rss_mb": max(run["peak_rss_mb"] for run in runs), "stages": stages,
-               "wall_runs": [run["wall_s"] for run in runs], "peak_rss_runs": [run["peak_rss_mb"] for run in runs]}
+               "wall_runs": [run["wall_s"] for run in runs], "peak_rss_runs": [run["peak_rss_mb"] for run in runs],
+               "probe_ms_runs": [run["probe_ms"] for run in runs]}
     for key in ("frames", "sampled", "detected", "error", "keyframes", "keyframe_classes", "keyframes_as_called",
                 "keyframe_classes_as_called", "outputs", "config", "untimed_decode_s", "rss_imports_mb",
                 *PER_FRAME):
@@ -650,7 +676,7 @@ def main(argv: list[str] | None = None) -> int:
                 runs[name].append(run_job(kind, spec, env, Path(folder)))
                 last = runs[name][-1]
                 print(f"  run {run + 1}/{args.runs} {name}: {last['wall_s']:.1f} s, {last['peak_rss_mb']:.0f} MB, "
-                      f"load {last['load_before']:.1f}", file=sys.stderr)
+                      f"load {last['load_before']:.1f}, probe {last['probe_ms']:.0f} ms", file=sys.stderr)
     results = {name: summarize(found) for name, found in runs.items()}
     floor = floors(results, args)
     ratio = ratios(results, floor, paper.interval)
@@ -682,7 +708,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{load_start[0]:.1f} at the start on {os.cpu_count()} cores",
               f"CPU: {cpu['model']}{numbers}, {cpu['cores']} cores, flags {' '.join(cpu['flags'])}; "
               f"kernels {args.kernels}: {json.dumps(job_kernels)}",
-              table(results, floor, agreement, args.runs),
+              table(results, floor, agreement, args.runs), *slow_stretches(runs),
               "", "ratios and issue 4 targets:", *targets(results, ratio, agreement, size)]
     if ref and ref.get("keyframes_as_called") != ref.get("keyframes"):
         report += ["", f"note: their call site passes the number of detected frames ({ref.get('detected')}) as "

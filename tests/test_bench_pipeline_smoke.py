@@ -29,6 +29,7 @@ def test_pipeline_benchmark_smoke_run(tmp_path, built_detector):
     assert "reference / ours paper" in printed
     assert printed.startswith("python benchmarks/bench_pipeline.py --smoke") and "commit" in printed.splitlines()[0]
     assert (tmp_path / "bench_pipeline.txt").read_text().strip() == printed.strip()  # the report beside the JSON
+    assert "speed probe before each job" in printed
     assert set(data) >= {"settings", "environment", "video", "results", "floor", "ratios", "agreement", "runs", "total_s"}
     rows = data["results"]
     assert {"reference", "ours paper", "ours fast"} <= set(rows)
@@ -36,7 +37,7 @@ def test_pipeline_benchmark_smoke_run(tmp_path, built_detector):
         assert any(name.startswith(kind) for name in rows), kind
     for name, row in rows.items():
         assert row["wall_s"] > 0 and row["peak_rss_mb"] > 0 and row["stages"] is not None, name
-        assert len(data["runs"][name]) == 1
+        assert len(data["runs"][name]) == 1 and data["runs"][name][0]["probe_ms"] > 0
     reference = rows["reference"]
     assert reference["error"] is None and reference["frames"] == 90 and reference["sampled"] == 23
     assert len(reference["keyframes"]) == 8 and len(reference["keyframe_classes"]) == 8
