@@ -1,4 +1,4 @@
-"""Rendered frames and paths as files: H.264 videos written with PyAV, TUM trajectories."""
+"""Rendered frames and paths as files: H.264 videos and HDR HEVC ones written with PyAV, TUM trajectories."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from fractions import Fraction
 from typing import Iterable, Mapping, Sequence
 
 import av
+import numpy as np
 import torch
 import torch.nn.functional as F
 from kornia.geometry.conversions import quaternion_to_rotation_matrix, rotation_matrix_to_quaternion
@@ -15,7 +16,7 @@ from torch import Tensor
 from ..errors import InputError
 from .arguments import describe
 
-__all__ = ["write_video", "write_tum_trajectory", "read_tum_trajectory"]
+__all__ = ["write_video", "write_hdr_video", "write_tum_trajectory", "read_tum_trajectory"]
 
 def write_video(
     frames: Tensor | Iterable[Tensor],
@@ -94,6 +95,56 @@ def _open_stream(container, height: int, width: int, fps: float, codec: str, crf
     stream.height, stream.width, stream.pix_fmt = height, width, pix_fmt
     stream.options = {"crf": str(crf), **(options or {})}
     return stream
+
+
+# FFmpeg's transfer codes of the HDR transfers, and BT.2020's codes of primaries and (non-constant luminance) matrix
+_HDR_TRANSFERS = {"pq": 16, "hlg": 18}
+_BT2020 = 9
+_BT2020_RED, _BT2020_BLUE = 0.2627, 0.0593  # BT.2020's luma coefficients
+
+
+def write_hdr_video(signal: Tensor, path: str | os.PathLike, transfer: str, fps: float = 30) -> None:
+    """Encode HDR frames as a phone records them: HEVC Main 10 (lossless, no B-frames), 4:2:0, BT.2020, HLG or PQ
+    tagged.
+
+    The R'G'B' signal becomes limited-range 10-bit Y'CbCr by BT.2020's non-constant-luminance matrix, here, not
+    in FFmpeg's scaler, so that what the file holds follows from the signal alone; chroma is the mean of each
+    2x2 block.
+
+    Args:
+        signal: ``(T, 3, H, W)`` float, non-linear R'G'B' in [0, 1] (BT.2020 primaries); ``H`` and ``W`` even.
+        path: output file (``.mp4``, ``.mkv``).
+        transfer: ``"hlg"`` or ``"pq"``, written into the stream's colour tags.
+        fps: frame rate.
+    """
+    if transfer not in _HDR_TRANSFERS:
+        raise InputError(f"write_hdr_video: transfer must be one of {sorted(_HDR_TRANSFERS)}, got {transfer!r}")
+    if not (isinstance(signal, Tensor) and signal.is_floating_point() and signal.ndim == 4 and signal.shape[1] == 3
+            and signal.shape[0] >= 1 and signal.shape[2] % 2 == 0 and signal.shape[3] % 2 == 0):
+        raise InputError(f"write_hdr_video: signal must be float (T, 3, H, W) with even H and W, got {describe(signal)}")
+    red, green, blue = signal.double().clamp(0.0, 1.0).unbind(1)
+    luma = _BT2020_RED * red + (1.0 - _BT2020_RED - _BT2020_BLUE) * green + _BT2020_BLUE * blue
+    blue_difference = (blue - luma) / (2.0 * (1.0 - _BT2020_BLUE))
+    red_difference = (red - luma) / (2.0 * (1.0 - _BT2020_RED))
+    height, width = signal.shape[2:]
+    with av.open(os.fspath(path), mode="w") as container:
+        stream = container.add_stream("libx265", rate=Fraction(fps).limit_denominator(1001))
+        stream.height, stream.width, stream.pix_fmt = height, width, "yuv420p10le"
+        stream.options = {"x265-params": "lossless=1:bframes=0:log-level=error"}
+        context = stream.codec_context
+        context.color_trc, context.color_primaries, context.colorspace = _HDR_TRANSFERS[transfer], _BT2020, _BT2020
+        context.color_range = 1  # limited ("tv")
+        for index in range(signal.shape[0]):
+            planes = [64.0 + 876.0 * luma[index]]
+            planes += [512.0 + 896.0 * F.avg_pool2d(d[index][None, None], 2)[0, 0] for d in (blue_difference,
+                                                                                           red_difference)]
+            frame = av.VideoFrame(width, height, "yuv420p10le")
+            for plane, values in zip(frame.planes, planes):
+                rows = np.zeros((plane.height, plane.line_size // 2), dtype="<u2")
+                rows[:, : values.shape[1]] = values.round().clamp(0, 1023).numpy()
+                plane.update(rows.tobytes())
+            container.mux(stream.encode(frame))
+        container.mux(stream.encode(None))
 
 
 def write_tum_trajectory(path: str | os.PathLike, timestamps: Tensor, rotations: Tensor, centers: Tensor) -> None:

@@ -1,7 +1,7 @@
 """Reading videos: files (PyAV, decord) and frame tensors as sampled scans and reads by index, frames as shown.
 
-Frames of files come out as players show them (:mod:`.orientation`); every open, scan and read of a file
-runs under the decode watchdog (:mod:`.watchdog`).
+Frames of files come out as players show them (:mod:`.orientation`), HDR ones tone-mapped to SDR
+(:mod:`.tone_mapping`); every open, scan and read of a file runs under the decode watchdog (:mod:`.watchdog`).
 """
 
 from .readers import READERS, open_video

@@ -8,7 +8,9 @@ decode timestamps as pts, so those are read with PyAV too (which costs a file wi
 packet or two more to open, and one whose pts look like decode timestamps decoding its first 16 frames).
 decord's reads land a frame off on ``Megamind.avi`` too, which is not looked for. An mp4 cut without
 re-encoding keeps the frames before the cut, which its edit list discards: decord counts them and, past the
-frames shown, returns neighbours "recovered" in their place, so such files are read with PyAV too.
+frames shown, returns neighbours "recovered" in their place, so such files are read with PyAV too. decord gives HDR frames (HLG, PQ) as
+they are stored; PyAV's reader tone-maps them to SDR as players do (:mod:`~.tone_mapping`), so they are
+read with PyAV too.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from .orientation import Display, display_of
 from .packets import CHECKED_FRAMES, demux, pts_decrease, pts_in_decode_order
 from .pyav_reader import PyAVVideo
 from .source import VideoInfo, VideoSource
+from .tone_mapping import is_hdr
 from .watchdog import beat
 
 
@@ -45,6 +48,8 @@ def decord_unless_turned(path: str, threads: int | None) -> VideoSource:
     reorder but used no B-frame keeps decord).
 
     A cut file: packets its edit list discards come before the first frame shown, which is decoded anyway.
+
+    An HDR file: its first frame's transfer tag.
     """
     try:
         with av.open(path) as container:
@@ -60,6 +65,7 @@ def decord_unless_turned(path: str, threads: int | None) -> VideoSource:
                     first = frames[0]
                     break
             display = display_of(first, stream, path) if first is not None else Display()
+            hdr = first is not None and is_hdr(first.color_trc)
             later = (packet.pts for packet in packets if packet.size and not packet.is_discard)
             misordered = display.is_plain and first is not None and pts_in_decode_order(
                 stream.codec_context.has_b_frames, itertools.chain(timestamps, later))
@@ -68,8 +74,8 @@ def decord_unless_turned(path: str, threads: int | None) -> VideoSource:
                 container.streams.video[0].thread_count = 1
                 misordered = pts_decrease(itertools.islice(container.decode(video=0), CHECKED_FRAMES))
     except (av.FFmpegError, UnicodeDecodeError, IndexError):  # decord reports what it makes of the file
-        display, misordered, cut = Display(), False, False
-    return DecordVideo(path) if display.is_plain and not (misordered or cut) else PyAVVideo(path, threads)
+        display, misordered, cut, hdr = Display(), False, False, False
+    return DecordVideo(path) if display.is_plain and not (misordered or cut or hdr) else PyAVVideo(path, threads)
 
 
 class DecordVideo(VideoSource):

@@ -22,7 +22,9 @@ out 384x288): :class:`~.source.VideoInfo`'s size, the RGB of scans and reads, an
 odometry. Scans for odometry take each frame's grey from FFmpeg's luma plane, scaled in C (stretched from
 the stored luma in FFmpeg's one resampling to the unturned grey size, then turned like the RGB), instead of
 from its RGB in torch. Turns are tensor transposes and flips, not resampling; frames of files shown as
-stored take the same path as ever.
+stored take the same path as ever. HDR frames (HLG or PQ transfer) come out tone-mapped to SDR BT.709 from
+FFmpeg's 16-bit RGB (:mod:`~seetrek_torch.video.tone_mapping`), and their grey for odometry is taken from
+that RGB in torch.
 """
 
 from __future__ import annotations
@@ -44,10 +46,12 @@ from .grey import grey_frames
 from .orientation import display_of
 from .packets import CHECKED_FRAMES, demux, pts_decrease, pts_in_decode_order
 from .source import VideoInfo, VideoSource
+from .tone_mapping import tone_map_of
 from .watchdog import beat
 
 
 _GREY16 = "gray16le" if sys.byteorder == "little" else "gray16be"  # read back as native uint16
+_GBRP16 = "gbrp16le" if sys.byteorder == "little" else "gbrp16be"
 
 
 class PyAVVideo(VideoSource):
@@ -81,8 +85,11 @@ class PyAVVideo(VideoSource):
         self._stored_size = (first.height, first.width)
         self._stretched_size = display.stretched_size(first.height, first.width)
         self._display = None if display.is_plain else display
+        # HDR frames are tone-mapped to SDR (None: SDR, converted by FFmpeg alone)
+        self._tone_map = tone_map_of(first.color_trc, first.color_primaries, path)
         # frames of the stream's own format, size and colour tags convert straight to planes when that is exact
-        self._planar_kind = _colour_kind(first) if _planar_conversion_is_exact(first) else None
+        exact = self._tone_map is None and _planar_conversion_is_exact(first)
+        self._planar_kind = _colour_kind(first) if exact else None
         self._grey_faithful: dict[tuple, bool] = {}  # by format, colour tags and grey size, see _grey
         name = os.path.basename(path)
         height, width = display.shown_size(*self._stored_size)
@@ -138,9 +145,11 @@ class PyAVVideo(VideoSource):
 
     def _rgb(self, frame: av.VideoFrame, reformatter: VideoReformatter) -> Tensor:
         """uint8 ``(3, H, W)`` as shown; a frame of another size (a mid-stream resolution change) is rescaled,
-        an anamorphic one stretched, in FFmpeg's scaler."""
+        an anamorphic one stretched, in FFmpeg's scaler; an HDR one tone-mapped from its 16-bit RGB."""
         height, width = self._stretched_size
-        if (frame.height, frame.width) == (height, width) and _colour_kind(frame) == self._planar_kind:
+        if self._tone_map is not None:
+            rgb = self._tone_map(_rgb48(frame, height, width, reformatter))
+        elif (frame.height, frame.width) == (height, width) and _colour_kind(frame) == self._planar_kind:
             rgb = _planar_rgb(frame, reformatter)
         else:
             rgb = _packed_rgb(frame, height, width, reformatter)
@@ -150,8 +159,9 @@ class PyAVVideo(VideoSource):
               reformatter: VideoReformatter) -> Tensor | None:
         """FFmpeg's grey of ``frame`` at ``size``, float ``(1, h, w)`` as shown (stretched from the stored frame
         in the one resampling, then turned); None for a frame of another size, or when the first frame of its
-        format and colour tags had a grey unfaithful to its RGB ``rgb``."""
-        if size is None or (frame.height, frame.width) != self._stored_size:
+        format and colour tags had a grey unfaithful to its RGB ``rgb``, or for HDR frames (FFmpeg's luma is
+        the HDR signal's, not the tone-mapped frame's)."""
+        if size is None or self._tone_map is not None or (frame.height, frame.width) != self._stored_size:
             return None
         kind = (*_colour_kind(frame), size)
         if self._grey_faithful.get(kind) is False:
@@ -383,6 +393,17 @@ def _packed_rgb(frame: av.VideoFrame, height: int, width: int, reformatter: Vide
     """uint8 ``(3, height, width)`` through FFmpeg's packed RGB: a channels-last view, transposed when stacked."""
     packed = reformatter.reformat(frame, format="rgb24", width=width, height=height)
     return torch.from_numpy(packed.to_ndarray()).permute(2, 0, 1)
+
+
+def _rgb48(frame: av.VideoFrame, height: int, width: int, reformatter: VideoReformatter) -> np.ndarray:
+    """uint16 ``(3, height, width)`` through FFmpeg's 16-bit planar RGB: the colour matrix and range applied, not
+    the transfer."""
+    planar = reformatter.reformat(frame, format=_GBRP16, width=width, height=height)
+    rgb = np.empty((3, height, width), dtype=np.uint16)
+    for channel, plane in zip((1, 2, 0), planar.planes):  # green, blue, red
+        rows = np.frombuffer(plane, dtype=np.uint16).reshape(plane.height, plane.line_size // 2)
+        rgb[channel] = rows[:, :width]
+    return rgb
 
 
 def _planar_rgb(frame: av.VideoFrame, reformatter: VideoReformatter) -> Tensor:

@@ -1,0 +1,122 @@
+"""HDR phone videos (HEVC Main 10, BT.2020, HLG or PQ) come out as an SDR player shows them.
+
+The files hold the HDR signal of a known SDR picture, made here from the standards' forward formulas (BT.1886,
+BT.2087, BT.2100, SMPTE ST 2084, BT.2408's 203-nit reference white): decoding must give the picture back.
+"""
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from skimage import data
+
+from seetrek_torch.video import open_video
+from seetrek_torch.testing import write_hdr_video
+from seetrek_torch.video.decord_reader import decord_unless_turned
+from seetrek_torch.video.grey import grey_frames
+from seetrek_torch.video.pyav_reader import PyAVVideo
+from seetrek_torch.video.tone_mapping import ToneMap, tone_map_of
+
+REFERENCE_WHITE_NITS = 203.0
+BT709_TO_BT2020 = np.array([[0.6274, 0.3293, 0.0433], [0.0691, 0.9195, 0.0114], [0.0164, 0.0880, 0.8956]])  # BT.2087
+BT2020_LUMA = np.array([0.2627, 0.6780, 0.0593])
+BLOCK = 8  # the picture is made of 8x8 blocks of one colour: 4:2:0 chroma and its upsampling keep their insides
+
+
+def sdr_picture(frames: int = 2) -> torch.Tensor:
+    """uint8 (T, 3, 192, 256): the astronaut in blocks, at most grey 224 (below the tone map's highlight knee),
+    shifted by a block from frame to frame; more pixels than the tone map takes at a time."""
+    small = torch.from_numpy(data.astronaut()).permute(2, 0, 1)[None].float()
+    small = F.interpolate(small, size=(192 // BLOCK, 256 // BLOCK), mode="area")
+    picture = F.interpolate(small, scale_factor=BLOCK, mode="nearest")[0] * (224.0 / 255.0)
+    return torch.stack([picture.roll(t * BLOCK, dims=2) for t in range(frames)]).round().to(torch.uint8)
+
+
+def hdr_signal(sdr: torch.Tensor, transfer: str) -> torch.Tensor:
+    """The HDR signal (T, 3, H, W) float64 that shows ``sdr``'s light, its white at HDR reference white."""
+    light = (sdr.double().numpy() / 255.0) ** 2.4  # BT.1886 display light, SDR white = 1
+    nits = np.einsum("ij,tjhw->tihw", BT709_TO_BT2020, light) * REFERENCE_WHITE_NITS
+    if transfer == "pq":
+        m1, m2 = 2610 / 16384, 2523 / 4096 * 128
+        c1, c2, c3 = 3424 / 4096, 2413 / 4096 * 32, 2392 / 4096 * 32
+        power = (nits / 10000.0) ** m1
+        signal = ((c1 + c2 * power) / (1 + c3 * power)) ** m2
+    else:  # HLG: the inverse of the OOTF of a 1000-nit display (gamma 1.2), then the OETF
+        display_luminance = np.einsum("j,tjhw->thw", BT2020_LUMA, nits)[:, None] / 1000.0
+        scene_luminance = np.maximum(display_luminance, 1e-12) ** (1 / 1.2)
+        scene = nits / 1000.0 / scene_luminance ** 0.2
+        a = 0.17883277
+        b, c = 1 - 4 * a, 0.5 - a * np.log(4 * a)
+        signal = np.where(scene <= 1 / 12, np.sqrt(3 * scene), a * np.log(np.maximum(12 * scene - b, 1e-12)) + c)
+    return torch.from_numpy(signal)
+
+
+def insides(frames: torch.Tensor) -> torch.Tensor:
+    """The pixels of each block away from its edges: (T, 3, H / 8 * 4, W / 8 * 4)."""
+    t, c, h, w = frames.shape
+    blocks = frames.reshape(t, c, h // BLOCK, BLOCK, w // BLOCK, BLOCK)[:, :, :, 2:-2, :, 2:-2]
+    return blocks.reshape(t, c, h // BLOCK * (BLOCK - 4), w // BLOCK * (BLOCK - 4))
+
+
+@pytest.mark.parametrize("transfer", ["hlg", "pq"])
+def test_an_hdr_video_shows_the_sdr_picture_its_signal_carries(tmp_path, transfer):
+    sdr = sdr_picture()
+    signal = hdr_signal(sdr, transfer)
+    path = tmp_path / f"{transfer}.mp4"
+    write_hdr_video(signal, path, transfer)
+    with open_video(path) as source:
+        frames = torch.cat([chunk for _, chunk in source.iter_sampled(1)])
+        assert source.read([1]).equal(frames[1:])
+    error = (insides(frames).int() - insides(sdr).int()).abs()
+    assert error.float().mean() <= 1.0 and error.max() <= 3, (error.float().mean(), error.max())
+    # the stored signal read as an SDR picture, as before tone mapping: far off
+    as_stored = (insides(signal.float()) * 255).round() - insides(sdr).float()
+    assert as_stored.abs().mean() > 10
+
+
+def test_hdr_highlights_roll_off_to_white_instead_of_clipping(tmp_path):
+    # a grey ramp of the HLG signal from 0 to its peak: SDR grey rises throughout, reaches white at the peak
+    ramp = torch.linspace(0.0, 1.0, 64, dtype=torch.float64).repeat_interleave(2)
+    signal = ramp.expand(1, 3, 16, -1).contiguous()
+    path = tmp_path / "ramp.mp4"
+    write_hdr_video(signal, path, "hlg")
+    with open_video(path) as source:
+        row = source.read([0])[0, :, 8].int()
+    assert (row[0] == row[1]).all() and (row[1] == row[2]).all()  # grey stays grey
+    grey = row[0, ::2]
+    assert (grey[1:] >= grey[:-1]).all() and grey[0] <= 1 and grey[-1] >= 253
+    reference_white = grey[round(0.75 * 63)]  # 75% of the HLG signal, 203 nits: rolled off a little
+    assert 240 <= reference_white <= 250 and reference_white < grey[-1]
+    # above reference white the highlights still differ instead of clipping to one level
+    assert len(set(grey[int(0.6 * 63):].tolist())) >= 4
+
+
+def test_hdr_grey_for_odometry_is_the_grey_of_the_shown_frames(tmp_path):
+    sdr = sdr_picture()
+    path = tmp_path / "hlg.mp4"
+    write_hdr_video(hdr_signal(sdr, "hlg"), path, "hlg")
+    with open_video(path) as source:
+        (_, frames, grey), = list(source.iter_sampled_with_grey(1, (96, 128)))
+    assert torch.equal(grey, grey_frames(frames, (96, 128)))
+
+
+def test_decord_leaves_hdr_files_to_pyav(tmp_path):
+    path = tmp_path / "pq.mp4"
+    write_hdr_video(hdr_signal(sdr_picture(1), "pq"), path, "pq")
+    assert isinstance(decord_unless_turned(str(path), None), PyAVVideo)
+
+
+def test_the_gamut_map_is_bt2087s():
+    bt2020_to_bt709 = np.array([[1.6605, -0.5876, -0.0728], [-0.1246, 1.1329, -0.0083], [-0.0182, -0.1006, 1.1187]])
+    assert np.abs(ToneMap.for_stream("hlg", 9).to_bt709 - bt2020_to_bt709).max() < 2e-4
+
+
+def test_sdr_tags_are_not_tone_mapped_and_unknown_hdr_primaries_warn():
+    assert tone_map_of(1, 1, "sdr.mp4") is None and tone_map_of(14, 9, "ten_bit_sdr.mp4") is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert np.array_equal(tone_map_of(18, 2, "unspecified.mp4").to_bt709, ToneMap.for_stream("hlg", 9).to_bt709)
+    with pytest.warns(UserWarning, match="odd.mp4: HDR frames with colour primaries 5"):
+        assert tone_map_of(16, 5, "odd.mp4").transfer == "pq"
