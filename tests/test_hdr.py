@@ -16,6 +16,7 @@ from seetrek_torch.video import open_video
 from seetrek_torch.testing import write_hdr_video
 from seetrek_torch.video.decord_reader import decord_unless_turned
 from seetrek_torch.video.grey import grey_frames
+from seetrek_torch.video import pyav_reader
 from seetrek_torch.video.pyav_reader import PyAVVideo
 from seetrek_torch.video.tone_mapping import ToneMap, tone_map_of
 
@@ -60,12 +61,13 @@ def insides(frames: torch.Tensor) -> torch.Tensor:
     return blocks.reshape(t, c, h // BLOCK * (BLOCK - 4), w // BLOCK * (BLOCK - 4))
 
 
-@pytest.mark.parametrize("transfer", ["hlg", "pq"])
-def test_an_hdr_video_shows_the_sdr_picture_its_signal_carries(tmp_path, transfer):
+@pytest.mark.parametrize("transfer,matrix_tagged", [("hlg", True), ("pq", True), ("hlg", False)])
+def test_an_hdr_video_shows_the_sdr_picture_its_signal_carries(tmp_path, transfer, matrix_tagged):
+    # a stream that leaves its colour matrix unspecified has BT.2100's (BT.2020 NCL), not swscale's BT.601
     sdr = sdr_picture()
     signal = hdr_signal(sdr, transfer)
     path = tmp_path / f"{transfer}.mp4"
-    write_hdr_video(signal, path, transfer)
+    write_hdr_video(signal, path, transfer, matrix_tagged=matrix_tagged)
     with open_video(path) as source:
         frames = torch.cat([chunk for _, chunk in source.iter_sampled(1)])
         assert source.read([1]).equal(frames[1:])
@@ -76,7 +78,7 @@ def test_an_hdr_video_shows_the_sdr_picture_its_signal_carries(tmp_path, transfe
     assert as_stored.abs().mean() > 10
 
 
-def test_hdr_highlights_roll_off_to_white_instead_of_clipping(tmp_path):
+def test_hdr_highlights_roll_off_to_white_at_the_peak_instead_of_clipping(tmp_path):
     # a grey ramp of the HLG signal from 0 to its peak: SDR grey rises throughout, reaches white at the peak
     ramp = torch.linspace(0.0, 1.0, 64, dtype=torch.float64).repeat_interleave(2)
     signal = ramp.expand(1, 3, 16, -1).contiguous()
@@ -86,14 +88,65 @@ def test_hdr_highlights_roll_off_to_white_instead_of_clipping(tmp_path):
         row = source.read([0])[0, :, 8].int()
     assert (row[0] == row[1]).all() and (row[1] == row[2]).all()  # grey stays grey
     grey = row[0, ::2]
-    assert (grey[1:] >= grey[:-1]).all() and grey[0] <= 1 and grey[-1] >= 253
+    assert (grey[1:] >= grey[:-1]).all() and grey[0] <= 1 and grey[-1] == 255
     reference_white = grey[round(0.75 * 63)]  # 75% of the HLG signal, 203 nits: rolled off a little
-    assert 240 <= reference_white <= 250 and reference_white < grey[-1]
-    # above reference white the highlights still differ instead of clipping to one level
-    assert len(set(grey[int(0.6 * 63):].tolist())) >= 4
+    assert 240 <= reference_white <= 248
+    # above reference white the highlights still differ instead of clipping to one level, up to the peak
+    assert grey[round(0.95 * 63)] < 255 and len(set(grey[round(0.75 * 63):].tolist())) >= 8
 
 
-def test_hdr_grey_for_odometry_is_the_grey_of_the_shown_frames(tmp_path):
+def pq_patch_of(nits: float) -> torch.Tensor:
+    """(1, 3, 16, 16) float64: the PQ signal of a grey of ``nits``."""
+    m1, m2 = 2610 / 16384, 2523 / 4096 * 128
+    c1, c2, c3 = 3424 / 4096, 2413 / 4096 * 32, 2392 / 4096 * 32
+    power = (nits / 10000.0) ** m1
+    return torch.full((1, 3, 16, 16), ((c1 + c2 * power) / (1 + c3 * power)) ** m2, dtype=torch.float64)
+
+
+@pytest.mark.parametrize("light_level", [{}, {"max_cll": 4000}, {"mastering_peak_nits": 4000}])
+def test_pq_highlights_reach_white_at_the_peak_the_stream_states(tmp_path, light_level):
+    # a 1000-nit grey is the peak of a stream that states none (white), a highlight of one mastered to 4000 nits
+    path = tmp_path / "pq.mp4"
+    write_hdr_video(pq_patch_of(1000.0), path, "pq", **light_level)
+    with open_video(path) as source:
+        grey = source.read([0])[0, :, 4:12, 4:12]
+    assert (grey == 255).all() if not light_level else (grey <= 254).all() and (grey >= 250).all()
+
+
+def grey_nits(signal: np.ndarray, transfer: str) -> np.ndarray:
+    """The display light in nits of a grey of each signal in [0, 1] (PQ's EOTF; HLG's on a 1000-nit display)."""
+    if transfer == "pq":
+        m1, m2 = 2610 / 16384, 2523 / 4096 * 128
+        c1, c2, c3 = 3424 / 4096, 2413 / 4096 * 32, 2392 / 4096 * 32
+        power = signal ** (1 / m2)
+        return 10000.0 * (np.maximum(power - c1, 0.0) / (c2 - c3 * power)) ** (1 / m1)
+    a = 0.17883277
+    b, c = 1 - 4 * a, 0.5 - a * np.log(4 * a)
+    scene = np.where(signal <= 0.5, signal ** 2 / 3, (np.exp((signal - c) / a) + b) / 12)
+    return 1000.0 * scene ** 1.2
+
+
+@pytest.mark.parametrize("transfer,peak_nits", [("hlg", None), ("pq", None), ("pq", 4000.0)])
+def test_the_tone_curve_rises_over_every_signal_and_whitens_near_the_peak(transfer, peak_nits):
+    # a curve that ignores the peak (an exponential roll-off) turned everything above ~315 nits white
+    tone_map = tone_map_of({"hlg": 18, "pq": 16}[transfer], 9, "ramp.mp4", peak_nits)
+    signal = np.arange(0, 65536, 16, dtype=np.uint16)
+    grey = tone_map(np.broadcast_to(signal, (3, 1, signal.size)).copy())[0, 0].numpy()
+    assert (np.diff(grey.astype(int)) >= 0).all() and grey[0] == 0
+    nits = grey_nits(signal / 65535.0, transfer)
+    peak = peak_nits or 1000.0
+    first_white = nits[np.argmax(grey == 255)]
+    # in 8 bits the last level spans the top of Reinhard's curve: from ~0.8 of a 1000-nit peak, ~0.4 of 4000
+    assert 0.35 * peak <= first_white <= peak, (first_white, peak)
+    assert len(set(grey[nits >= REFERENCE_WHITE_NITS].tolist())) >= 10
+
+
+def test_hdr_grey_for_odometry_is_the_grey_of_the_shown_frames(tmp_path, monkeypatch):
+    # FFmpeg's luma of an HDR frame is the HDR signal's: not asked for at all
+    def no_decoder_grey(*args):
+        raise AssertionError("FFmpeg's grey taken for an HDR frame")
+
+    monkeypatch.setattr(pyav_reader, "_decoder_grey", no_decoder_grey)
     sdr = sdr_picture()
     path = tmp_path / "hlg.mp4"
     write_hdr_video(hdr_signal(sdr, "hlg"), path, "hlg")
@@ -108,15 +161,16 @@ def test_decord_leaves_hdr_files_to_pyav(tmp_path):
     assert isinstance(decord_unless_turned(str(path), None), PyAVVideo)
 
 
-def test_the_gamut_map_is_bt2087s():
+def test_the_gamut_map_is_bt2407s():
     bt2020_to_bt709 = np.array([[1.6605, -0.5876, -0.0728], [-0.1246, 1.1329, -0.0083], [-0.0182, -0.1006, 1.1187]])
-    assert np.abs(ToneMap.for_stream("hlg", 9).to_bt709 - bt2020_to_bt709).max() < 2e-4
+    assert np.abs(ToneMap.for_stream("hlg", 9, 1000.0).to_bt709 - bt2020_to_bt709).max() < 2e-4
 
 
 def test_sdr_tags_are_not_tone_mapped_and_unknown_hdr_primaries_warn():
     assert tone_map_of(1, 1, "sdr.mp4") is None and tone_map_of(14, 9, "ten_bit_sdr.mp4") is None
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        assert np.array_equal(tone_map_of(18, 2, "unspecified.mp4").to_bt709, ToneMap.for_stream("hlg", 9).to_bt709)
+        assert np.array_equal(tone_map_of(18, 2, "unspecified.mp4").to_bt709,
+                              ToneMap.for_stream("hlg", 9, 1000.0).to_bt709)
     with pytest.warns(UserWarning, match="odd.mp4: HDR frames with colour primaries 5"):
         assert tone_map_of(16, 5, "odd.mp4").transfer == "pq"

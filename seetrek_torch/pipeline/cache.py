@@ -20,7 +20,7 @@ from .results import ANALYSIS_VERSION, SeeTrekResult, VideoAnalysis
 
 __all__ = ["AnalysisCache", "content_hash", "encode_cached", "json_value", "CACHE_VERSION"]
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: frames as shown (display matrix, pixel aspect, HDR tone mapping)
 _CHUNK = 1 << 20
 
 

@@ -99,11 +99,13 @@ def _open_stream(container, height: int, width: int, fps: float, codec: str, crf
 
 # FFmpeg's transfer codes of the HDR transfers, and BT.2020's codes of primaries and (non-constant luminance) matrix
 _HDR_TRANSFERS = {"pq": 16, "hlg": 18}
-_BT2020 = 9
+_BT2020, _UNSPECIFIED = 9, 2  # FFmpeg's codes of colour primaries and matrices
 _BT2020_RED, _BT2020_BLUE = 0.2627, 0.0593  # BT.2020's luma coefficients
 
 
-def write_hdr_video(signal: Tensor, path: str | os.PathLike, transfer: str, fps: float = 30) -> None:
+def write_hdr_video(signal: Tensor, path: str | os.PathLike, transfer: str, fps: float = 30, *,
+                    max_cll: int | None = None, mastering_peak_nits: int | None = None,
+                    matrix_tagged: bool = True) -> None:
     """Encode HDR frames as a phone records them: HEVC Main 10 (lossless, no B-frames), 4:2:0, BT.2020, HLG or PQ
     tagged.
 
@@ -116,6 +118,10 @@ def write_hdr_video(signal: Tensor, path: str | os.PathLike, transfer: str, fps:
         path: output file (``.mp4``, ``.mkv``).
         transfer: ``"hlg"`` or ``"pq"``, written into the stream's colour tags.
         fps: frame rate.
+        max_cll: the content light level's MaxCLL in nits, written as HDR10's SEI (None: none).
+        mastering_peak_nits: the mastering display's peak luminance in nits, with BT.2020's primaries and a
+            0.005-nit black, written as HDR10's SEI (None: none).
+        matrix_tagged: whether the stream names its colour matrix (False: unspecified, as some tools write).
     """
     if transfer not in _HDR_TRANSFERS:
         raise InputError(f"write_hdr_video: transfer must be one of {sorted(_HDR_TRANSFERS)}, got {transfer!r}")
@@ -130,9 +136,16 @@ def write_hdr_video(signal: Tensor, path: str | os.PathLike, transfer: str, fps:
     with av.open(os.fspath(path), mode="w") as container:
         stream = container.add_stream("libx265", rate=Fraction(fps).limit_denominator(1001))
         stream.height, stream.width, stream.pix_fmt = height, width, "yuv420p10le"
-        stream.options = {"x265-params": "lossless=1:bframes=0:log-level=error"}
+        params = "lossless=1:bframes=0:log-level=error"
+        if max_cll is not None:
+            params += f":max-cll={int(max_cll)},{int(max_cll)}"
+        if mastering_peak_nits is not None:  # chromaticities in 0.00002, luminances in 0.0001 nits
+            params += (":master-display=G(8500,39850)B(6550,2300)R(35400,14600)WP(15635,16450)"
+                       f"L({int(mastering_peak_nits) * 10000},50)")
+        stream.options = {"x265-params": params}
         context = stream.codec_context
-        context.color_trc, context.color_primaries, context.colorspace = _HDR_TRANSFERS[transfer], _BT2020, _BT2020
+        context.color_trc, context.color_primaries = _HDR_TRANSFERS[transfer], _BT2020
+        context.colorspace = _BT2020 if matrix_tagged else _UNSPECIFIED
         context.color_range = 1  # limited ("tv")
         for index in range(signal.shape[0]):
             planes = [64.0 + 876.0 * luma[index]]

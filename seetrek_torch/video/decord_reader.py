@@ -8,9 +8,9 @@ decode timestamps as pts, so those are read with PyAV too (which costs a file wi
 packet or two more to open, and one whose pts look like decode timestamps decoding its first 16 frames).
 decord's reads land a frame off on ``Megamind.avi`` too, which is not looked for. An mp4 cut without
 re-encoding keeps the frames before the cut, which its edit list discards: decord counts them and, past the
-frames shown, returns neighbours "recovered" in their place, so such files are read with PyAV too. decord gives HDR frames (HLG, PQ) as
-they are stored; PyAV's reader tone-maps them to SDR as players do (:mod:`~.tone_mapping`), so they are
-read with PyAV too.
+frames shown, returns neighbours "recovered" in their place, so such files are read with PyAV too. decord
+gives HDR frames (HLG, PQ) as they are stored; PyAV's reader tone-maps them to SDR as players do
+(:mod:`~.tone_mapping`), so they are read with PyAV too.
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ def decord_unless_turned(path: str, threads: int | None) -> VideoSource:
             display = display_of(first, stream, path) if first is not None else Display()
             hdr = first is not None and is_hdr(first.color_trc)
             later = (packet.pts for packet in packets if packet.size and not packet.is_discard)
-            misordered = display.is_plain and first is not None and pts_in_decode_order(
+            misordered = display.is_plain and not hdr and first is not None and pts_in_decode_order(
                 stream.codec_context.has_b_frames, itertools.chain(timestamps, later))
         if misordered:  # confirmed where the decoder's output reorders them (not where no B-frame was used)
             with av.open(path) as container:

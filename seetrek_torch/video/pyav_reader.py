@@ -46,12 +46,13 @@ from .grey import grey_frames
 from .orientation import display_of
 from .packets import CHECKED_FRAMES, demux, pts_decrease, pts_in_decode_order
 from .source import VideoInfo, VideoSource
-from .tone_mapping import tone_map_of
+from .tone_mapping import content_peak_nits, tone_map_of
 from .watchdog import beat
 
 
 _GREY16 = "gray16le" if sys.byteorder == "little" else "gray16be"  # read back as native uint16
 _GBRP16 = "gbrp16le" if sys.byteorder == "little" else "gbrp16be"
+_UNSPECIFIED_MATRIX, _BT2020_MATRIX = 2, 9  # FFmpeg's AVColorSpace codes
 
 
 class PyAVVideo(VideoSource):
@@ -86,7 +87,7 @@ class PyAVVideo(VideoSource):
         self._stretched_size = display.stretched_size(first.height, first.width)
         self._display = None if display.is_plain else display
         # HDR frames are tone-mapped to SDR (None: SDR, converted by FFmpeg alone)
-        self._tone_map = tone_map_of(first.color_trc, first.color_primaries, path)
+        self._tone_map = tone_map_of(first.color_trc, first.color_primaries, path, content_peak_nits(first))
         # frames of the stream's own format, size and colour tags convert straight to planes when that is exact
         exact = self._tone_map is None and _planar_conversion_is_exact(first)
         self._planar_kind = _colour_kind(first) if exact else None
@@ -397,8 +398,10 @@ def _packed_rgb(frame: av.VideoFrame, height: int, width: int, reformatter: Vide
 
 def _rgb48(frame: av.VideoFrame, height: int, width: int, reformatter: VideoReformatter) -> np.ndarray:
     """uint16 ``(3, height, width)`` through FFmpeg's 16-bit planar RGB: the colour matrix and range applied, not
-    the transfer."""
-    planar = reformatter.reformat(frame, format=_GBRP16, width=width, height=height)
+    the transfer. A frame of unspecified matrix takes BT.2020's (non-constant luminance, BT.2100's), not
+    swscale's BT.601."""
+    matrix = _BT2020_MATRIX if frame.colorspace == _UNSPECIFIED_MATRIX else None  # None: the frame's own
+    planar = reformatter.reformat(frame, format=_GBRP16, width=width, height=height, src_colorspace=matrix)
     rgb = np.empty((3, height, width), dtype=np.uint16)
     for channel, plane in zip((1, 2, 0), planar.planes):  # green, blue, red
         rows = np.frombuffer(plane, dtype=np.uint16).reshape(plane.height, plane.line_size // 2)

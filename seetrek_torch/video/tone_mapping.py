@@ -9,31 +9,39 @@ gamut. Players tone-map them for an SDR screen; so does the reader, at decoding,
 2. HDR reference white (203 nits, BT.2408; 75% of the HLG signal) has the light of SDR white;
 3. the source primaries to BT.709's, in linear light (BT.2087); colours outside BT.709 are clipped;
 4. light above :data:`KNEE` of SDR white's is compressed smoothly towards white, on the largest of the
-   three channels so that hues keep their ratios: highlights brighter than reference white, up to the
-   format's peak, stay apart instead of clipping to flat white, and reference white itself ends at 93% of
-   SDR white's light (about grey 246);
+   three channels so that hues keep their ratios, reaching white's light at the stream's peak: HLG's 1000
+   nits; PQ's from the stream's content light level (MaxCLL), else its mastering display's peak, else
+   :data:`PQ_DEFAULT_PEAK_NITS`. Highlights stay apart instead of clipping to flat white, as far as 8 bits
+   allow: a dozen levels lie above reference white, the last from ~0.8 of a 1000-nit peak (~0.4 of a
+   4000-nit one) up. Reference white itself ends at 90% of SDR white's light (about grey 244);
 5. display light to the signal of a BT.1886 display (gamma 2.4), rounded to 8 bits.
 
-SDR video, whatever its bit depth, is not touched.
+SDR video, whatever its bit depth, is not touched. The map is chosen from a stream's first frame: a stream
+that changes its colour tags or its light level mid-way keeps the first frame's.
 """
 
 from __future__ import annotations
 
+import functools
 import math
+import struct
 import warnings
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+from av.sidedata.sidedata import Type as SideDataType
 from torch import Tensor
 
-__all__ = ["ToneMap", "is_hdr", "tone_map_of", "KNEE", "REFERENCE_WHITE_NITS"]
+__all__ = ["ToneMap", "is_hdr", "tone_map_of", "content_peak_nits", "KNEE", "REFERENCE_WHITE_NITS",
+           "PQ_DEFAULT_PEAK_NITS"]
 
 REFERENCE_WHITE_NITS = 203.0  # BT.2408: HDR reference (graphics) white, shown as SDR white
 HLG_PEAK_NITS = 1000.0  # BT.2100: the nominal peak of the HLG display whose OOTF the map follows
 HLG_SYSTEM_GAMMA = 1.2  # BT.2100's gamma for a 1000-nit display
 SDR_GAMMA = 2.4  # BT.1886
 KNEE = 0.8  # display light (SDR white = 1) above which highlights are compressed
+PQ_DEFAULT_PEAK_NITS = 1000.0  # PQ streams that state no light level: BT.2408's common mastering peak
 
 # FFmpeg's codes (AVColorTransferCharacteristic, AVColorPrimaries)
 _TRANSFERS = {16: "pq", 18: "hlg"}
@@ -57,6 +65,7 @@ _PQ_PEAK_NITS = 10000.0
 
 
 def _xyz(x: float, y: float) -> Tensor:
+    """(3,) float64: CIE XYZ of chromaticity ``(x, y)`` at ``Y = 1``."""
     return torch.tensor([x / y, 1.0, (1.0 - x - y) / y], dtype=torch.float64)
 
 
@@ -67,7 +76,7 @@ def _rgb_to_xyz(primaries: tuple[tuple[float, float], ...]) -> Tensor:
     return corners * gains
 
 
-_ENCODE_STEPS = 4095  # the 8-bit encoding looked up by the square root of light: under 0.1 grey level off
+_ENCODE_STEPS = 4095  # the 8-bit encoding looked up by the square root of light (ToneMap.encode)
 _BLOCK_PIXELS = 32768  # pixels mapped at a time
 
 
@@ -77,24 +86,34 @@ class ToneMap:
 
     Attributes:
         transfer: ``"hlg"`` or ``"pq"``.
+        peak: the stream's peak display light in units of reference white, where highlights reach SDR white.
         to_bt709: (3, 3) float32, linear RGB of the stream's primaries to linear BT.709 RGB.
         luminance: (3,) float32, the luminance of each of the stream's linear primaries (HLG's OOTF).
+        decode: (65536,) float32, a channel's 16-bit signal to its light: PQ's display light in units of
+            reference white, HLG's scene light in [0, 1].
+        encode: (4096,) uint8, the square root of display light (SDR white = 1) on 4095 steps to its 8-bit
+            BT.1886 signal (under 0.1 grey level off the exact encoding).
     """
 
     transfer: str
+    peak: float
     to_bt709: np.ndarray
     luminance: np.ndarray
-    decode: np.ndarray  # (65536,) float32: 16-bit signal -> light of each channel (PQ: display, HLG: scene)
-    encode: np.ndarray  # (_ENCODE_STEPS + 1,) uint8: sqrt of display light (SDR white = 1) -> BT.1886 signal
+    decode: np.ndarray
+    encode: np.ndarray
 
     @classmethod
-    def for_stream(cls, transfer: str, primaries: int) -> "ToneMap":
+    @functools.lru_cache(maxsize=8)  # its tables take a few ms to build, once per stream kind, not per opened file
+    def for_stream(cls, transfer: str, primaries: int, peak_nits: float) -> "ToneMap":
+        """The map of ``transfer`` (``"hlg"``, ``"pq"``) frames of FFmpeg's ``primaries`` code (BT.709, BT.2020,
+        P3-D65) whose highlights peak at ``peak_nits``."""
         source = _rgb_to_xyz(_PRIMARIES[primaries])
         to_bt709 = torch.linalg.solve(_rgb_to_xyz(_PRIMARIES[_BT709]), source)
         signal = torch.arange(65536, dtype=torch.float64) / 65535.0
         roots = torch.arange(_ENCODE_STEPS + 1, dtype=torch.float64) / _ENCODE_STEPS
         encode = (roots.pow(2.0 / SDR_GAMMA) * 255.0).round().to(torch.uint8)
-        return cls(transfer, to_bt709.float().numpy(), source[1].float().numpy(),
+        peak = max(peak_nits, REFERENCE_WHITE_NITS) / REFERENCE_WHITE_NITS
+        return cls(transfer, peak, to_bt709.float().numpy(), source[1].float().numpy(),
                    _signal_to_light(signal, transfer).float().numpy(), encode.numpy())
 
     def __call__(self, signal: np.ndarray) -> Tensor:
@@ -125,7 +144,7 @@ class ToneMap:
             gain *= np.float32(HLG_PEAK_NITS / REFERENCE_WHITE_NITS)
             bt709 *= gain
         np.maximum(bt709, np.float32(0.0), out=bt709)  # outside BT.709's gamut
-        _compress_highlights(bt709)
+        _compress_highlights(bt709, self.peak)
         roots = np.sqrt(bt709, out=bt709)
         roots *= np.float32(_ENCODE_STEPS)
         roots += np.float32(0.5)
@@ -133,8 +152,8 @@ class ToneMap:
 
 
 def _signal_to_light(signal: Tensor, transfer: str) -> Tensor:
-    """Each channel's signal in [0, 1] to light: PQ's display light in units of reference white, HLG's scene
-    light in [0, 1] (its inverse OETF)."""
+    """float64 ``(N,)`` signal in [0, 1] to each channel's light, float64 ``(N,)``: PQ's display light in units
+    of reference white, HLG's scene light in [0, 1] (its inverse OETF)."""
     if transfer == "pq":
         power = signal.pow(1.0 / _PQ_M2)
         ratio = (power - _PQ_C1).clamp_(min=0.0) / (_PQ_C2 - _PQ_C3 * power)
@@ -143,16 +162,52 @@ def _signal_to_light(signal: Tensor, transfer: str) -> Tensor:
     return torch.where(signal <= 0.5, signal.square() / 3.0, high)
 
 
-def _compress_highlights(light: np.ndarray) -> None:
-    """Light ``(3, P)`` above :data:`KNEE` on the largest channel rolled off towards 1 in place, with slope 1 at
-    the knee: ``k + (1 - k) (1 - exp(-(m - k) / (1 - k)))``; a pixel's channels are scaled together."""
-    peak = np.maximum(np.maximum(light[0], light[1]), light[2])
-    over = np.maximum(peak - np.float32(KNEE), np.float32(0.0))
-    rolled = np.exp(over * np.float32(-1.0 / (1.0 - KNEE)), out=over)  # numpy's exp is vectorised, expm1 not
-    rolled *= np.float32(-(1.0 - KNEE))
-    rolled += np.float32(1.0)
-    light *= rolled / np.maximum(peak, np.float32(KNEE))  # 1 at or under the knee
+def _compress_highlights(light: np.ndarray, peak: float) -> None:
+    """float32 light ``(3, P)`` (SDR white = 1) above :data:`KNEE` on the largest channel rolled off in place,
+    reaching 1 at ``peak`` (> 1), with slope 1 at the knee; a pixel's channels are scaled together.
+
+    Over the knee, in units of the headroom ``1 - k``: ``u = (m - k) / (1 - k)`` goes to
+    ``u (1 + u / U^2) / (1 + u)`` (Reinhard's curve with its white at ``U = (peak - k) / (1 - k)``), rising
+    throughout, 1 at ``U``; light past the peak clips.
+    """
+    headroom = np.float32(1.0 - KNEE)
+    largest = np.maximum(np.maximum(light[0], light[1]), light[2])
+    over = np.maximum(largest - np.float32(KNEE), np.float32(0.0))
+    over /= headroom
+    white = np.float32((peak - KNEE) / (1.0 - KNEE))
+    rolled = over * (np.float32(1.0) + over / (white * white)) / (np.float32(1.0) + over)
+    rolled *= headroom
+    rolled += np.float32(KNEE)
+    light *= rolled / np.maximum(largest, np.float32(KNEE))  # 1 at or under the knee
     np.minimum(light, np.float32(1.0), out=light)
+
+
+def content_peak_nits(frame) -> float | None:
+    """The peak light an HDR ``frame`` (``av.VideoFrame``) states in its side data, in nits: its content light
+    level's MaxCLL, else its mastering display's peak luminance; None where it states neither."""
+    side_data = frame.side_data
+    for kind, read in ((SideDataType.CONTENT_LIGHT_LEVEL, _max_cll),
+                       (SideDataType.MASTERING_DISPLAY_METADATA, _mastering_peak)):
+        if kind in side_data:
+            nits = read(bytes(side_data[kind]))
+            if nits is not None and nits > 0:
+                return nits
+    return None
+
+
+def _max_cll(payload: bytes) -> float | None:
+    """FFmpeg's AVContentLightMetadata: MaxCLL and MaxFALL as unsigned ints, in nits."""
+    return float(struct.unpack_from("=I", payload)[0]) if len(payload) >= 4 else None
+
+
+def _mastering_peak(payload: bytes) -> float | None:
+    """FFmpeg's AVMasteringDisplayMetadata: primaries and white point (8 rationals), minimum and maximum
+    luminance (rationals, nits), then whether the primaries and the luminances are set (ints)."""
+    if len(payload) < 88:
+        return None
+    numerator, denominator = struct.unpack_from("=ii", payload, 72)
+    has_luminance, = struct.unpack_from("=i", payload, 84)
+    return numerator / denominator if has_luminance and denominator > 0 else None
 
 
 def is_hdr(color_trc: int) -> bool:
@@ -160,11 +215,12 @@ def is_hdr(color_trc: int) -> bool:
     return int(color_trc) in _TRANSFERS
 
 
-def tone_map_of(color_trc: int, color_primaries: int, path: str) -> ToneMap | None:
+def tone_map_of(color_trc: int, color_primaries: int, path: str, peak_nits: float | None = None) -> ToneMap | None:
     """The map of a stream whose frames carry FFmpeg's transfer and primaries codes, or None for SDR.
 
     HDR frames of unspecified primaries are taken as BT.2020 (BT.2100's); of primaries other than BT.709,
-    BT.2020 and P3-D65, likewise, with a warning naming ``path``.
+    BT.2020 and P3-D65, likewise, with a warning naming ``path``. ``peak_nits`` is a PQ stream's stated peak
+    (:func:`content_peak_nits`; None: :data:`PQ_DEFAULT_PEAK_NITS`); HLG's is its nominal display's, 1000 nits.
     """
     if not is_hdr(color_trc):
         return None
@@ -174,4 +230,9 @@ def tone_map_of(color_trc: int, color_primaries: int, path: str) -> ToneMap | No
             warnings.warn(f"{path}: HDR frames with colour primaries {primaries} (FFmpeg's code), which the "
                           f"reader does not know: taken as BT.2020's", stacklevel=3)
         primaries = _BT2020
-    return ToneMap.for_stream(_TRANSFERS[int(color_trc)], primaries)
+    transfer = _TRANSFERS[int(color_trc)]
+    if transfer == "hlg":
+        peak = HLG_PEAK_NITS
+    else:
+        peak = min(float(peak_nits), _PQ_PEAK_NITS) if peak_nits is not None else PQ_DEFAULT_PEAK_NITS
+    return ToneMap.for_stream(transfer, primaries, peak)
