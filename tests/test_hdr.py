@@ -6,6 +6,8 @@ BT.2087, BT.2100, SMPTE ST 2084, BT.2408's 203-nit reference white): decoding mu
 
 import warnings
 
+import av
+
 import numpy as np
 import pytest
 import torch
@@ -174,3 +176,23 @@ def test_sdr_tags_are_not_tone_mapped_and_unknown_hdr_primaries_warn():
                               ToneMap.for_stream("hlg", 9, 1000.0).to_bt709)
     with pytest.warns(UserWarning, match="odd.mp4: HDR frames with colour primaries 5"):
         assert tone_map_of(16, 5, "odd.mp4").transfer == "pq"
+
+
+def test_a_phone_held_upright_hdr_video_comes_out_turned_and_tone_mapped(tmp_path):
+    # HLG with B-frames and the display matrix of a phone held upright: the plain file's frames, turned a
+    # quarter clockwise, in reads, scans and the scan's grey
+    signal = hdr_signal(sdr_picture(6), "hlg")
+    height = signal.shape[2]
+    one = 1 << 16
+    upright = (0, one, 0, -one, 0, 0, height * one, 0, 1 << 30)
+    write_hdr_video(signal, tmp_path / "plain.mp4", "hlg")
+    write_hdr_video(signal, tmp_path / "upright.mp4", "hlg", display_matrix=upright)
+    with open_video(tmp_path / "plain.mp4") as source:
+        expected = torch.rot90(source.read(range(6)), k=-1, dims=(2, 3))
+    with av.open(str(tmp_path / "upright.mp4")) as container:
+        assert container.streams.video[0].codec_context.has_b_frames
+    with open_video(tmp_path / "upright.mp4") as source:
+        assert source.info.height == 256 and source.info.width == 192
+        assert source.read([4, 1]).equal(expected[[4, 1]])
+        _, frames, grey = [torch.cat(part) for part in zip(*source.iter_sampled_with_grey(2, (64, 48)))]
+    assert frames.equal(expected[::2]) and torch.equal(grey, grey_frames(frames, (64, 48)))

@@ -105,9 +105,9 @@ _BT2020_RED, _BT2020_BLUE = 0.2627, 0.0593  # BT.2020's luma coefficients
 
 def write_hdr_video(signal: Tensor, path: str | os.PathLike, transfer: str, fps: float = 30, *,
                     max_cll: int | None = None, mastering_peak_nits: int | None = None,
-                    matrix_tagged: bool = True) -> None:
-    """Encode HDR frames as a phone records them: HEVC Main 10 (lossless, no B-frames), 4:2:0, BT.2020, HLG or PQ
-    tagged.
+                    matrix_tagged: bool = True, display_matrix: Sequence[int] | None = None) -> None:
+    """Encode HDR frames as a phone records them: HEVC Main 10 (lossless, with B-frames where there are 3 frames or
+    more: FFmpeg's mp4 muxer refuses x265's shorter ones), 4:2:0, BT.2020, HLG or PQ tagged.
 
     The R'G'B' signal becomes limited-range 10-bit Y'CbCr by BT.2020's non-constant-luminance matrix, here, not
     in FFmpeg's scaler, so that what the file holds follows from the signal alone; chroma is the mean of each
@@ -122,6 +122,8 @@ def write_hdr_video(signal: Tensor, path: str | os.PathLike, transfer: str, fps:
         mastering_peak_nits: the mastering display's peak luminance in nits, with BT.2020's primaries and a
             0.005-nit black, written as HDR10's SEI (None: none).
         matrix_tagged: whether the stream names its colour matrix (False: unspecified, as some tools write).
+        display_matrix: the 9 integers of an mp4's display matrix (FFmpeg's layout), as a phone held upright
+            or turned writes it; None: shown as stored.
     """
     if transfer not in _HDR_TRANSFERS:
         raise InputError(f"write_hdr_video: transfer must be one of {sorted(_HDR_TRANSFERS)}, got {transfer!r}")
@@ -134,15 +136,18 @@ def write_hdr_video(signal: Tensor, path: str | os.PathLike, transfer: str, fps:
     red_difference = (red - luma) / (2.0 * (1.0 - _BT2020_RED))
     height, width = signal.shape[2:]
     with av.open(os.fspath(path), mode="w") as container:
-        stream = container.add_stream("libx265", rate=Fraction(fps).limit_denominator(1001))
+        rate = Fraction(fps).limit_denominator(1001)
+        stream = container.add_stream("libx265", rate=rate)
         stream.height, stream.width, stream.pix_fmt = height, width, "yuv420p10le"
-        params = "lossless=1:bframes=0:log-level=error"
+        params = f"lossless=1:bframes={2 if signal.shape[0] >= 3 else 0}:log-level=error"
         if max_cll is not None:
             params += f":max-cll={int(max_cll)},{int(max_cll)}"
         if mastering_peak_nits is not None:  # chromaticities in 0.00002, luminances in 0.0001 nits
             params += (":master-display=G(8500,39850)B(6550,2300)R(35400,14600)WP(15635,16450)"
                        f"L({int(mastering_peak_nits) * 10000},50)")
         stream.options = {"x265-params": params}
+        if display_matrix is not None:
+            stream.set_display_matrix(tuple(display_matrix))
         context = stream.codec_context
         context.color_trc, context.color_primaries = _HDR_TRANSFERS[transfer], _BT2020
         context.colorspace = _BT2020 if matrix_tagged else _UNSPECIFIED
@@ -152,6 +157,7 @@ def write_hdr_video(signal: Tensor, path: str | os.PathLike, transfer: str, fps:
             planes += [512.0 + 896.0 * F.avg_pool2d(d[index][None, None], 2)[0, 0] for d in (blue_difference,
                                                                                            red_difference)]
             frame = av.VideoFrame(width, height, "yuv420p10le")
+            frame.pts, frame.time_base = index, 1 / rate  # with B-frames the muxer needs the frames' own pts
             for plane, values in zip(frame.planes, planes):
                 rows = np.zeros((plane.height, plane.line_size // 2), dtype="<u2")
                 rows[:, : values.shape[1]] = values.round().clamp(0, 1023).numpy()
