@@ -25,6 +25,11 @@ from seetrek_torch.video.tone_mapping import ToneMap, tone_map_of
 REFERENCE_WHITE_NITS = 203.0
 BT709_TO_BT2020 = np.array([[0.6274, 0.3293, 0.0433], [0.0691, 0.9195, 0.0114], [0.0164, 0.0880, 0.8956]])  # BT.2087
 BT2020_LUMA = np.array([0.2627, 0.6780, 0.0593])
+# SMPTE ST 2084 (PQ) and BT.2100 HLG constants
+PQ_M1, PQ_M2 = 2610 / 16384, 2523 / 4096 * 128
+PQ_C1, PQ_C2, PQ_C3 = 3424 / 4096, 2413 / 4096 * 32, 2392 / 4096 * 32
+HLG_A = 0.17883277
+HLG_B, HLG_C = 1 - 4 * HLG_A, 0.5 - HLG_A * np.log(4 * HLG_A)
 BLOCK = 8  # the picture is made of 8x8 blocks of one colour: 4:2:0 chroma and its upsampling keep their insides
 
 
@@ -42,18 +47,20 @@ def hdr_signal(sdr: torch.Tensor, transfer: str) -> torch.Tensor:
     light = (sdr.double().numpy() / 255.0) ** 2.4  # BT.1886 display light, SDR white = 1
     nits = np.einsum("ij,tjhw->tihw", BT709_TO_BT2020, light) * REFERENCE_WHITE_NITS
     if transfer == "pq":
-        m1, m2 = 2610 / 16384, 2523 / 4096 * 128
-        c1, c2, c3 = 3424 / 4096, 2413 / 4096 * 32, 2392 / 4096 * 32
-        power = (nits / 10000.0) ** m1
-        signal = ((c1 + c2 * power) / (1 + c3 * power)) ** m2
+        signal = pq_signal(nits)
     else:  # HLG: the inverse of the OOTF of a 1000-nit display (gamma 1.2), then the OETF
         display_luminance = np.einsum("j,tjhw->thw", BT2020_LUMA, nits)[:, None] / 1000.0
         scene_luminance = np.maximum(display_luminance, 1e-12) ** (1 / 1.2)
         scene = nits / 1000.0 / scene_luminance ** 0.2
-        a = 0.17883277
-        b, c = 1 - 4 * a, 0.5 - a * np.log(4 * a)
-        signal = np.where(scene <= 1 / 12, np.sqrt(3 * scene), a * np.log(np.maximum(12 * scene - b, 1e-12)) + c)
+        high = HLG_A * np.log(np.maximum(12 * scene - HLG_B, 1e-12)) + HLG_C
+        signal = np.where(scene <= 1 / 12, np.sqrt(3 * scene), high)
     return torch.from_numpy(signal)
+
+
+def pq_signal(nits):
+    """PQ's inverse EOTF: the signal in [0, 1] of display light in nits."""
+    power = (nits / 10000.0) ** PQ_M1
+    return ((PQ_C1 + PQ_C2 * power) / (1 + PQ_C3 * power)) ** PQ_M2
 
 
 def insides(frames: torch.Tensor) -> torch.Tensor:
@@ -99,10 +106,7 @@ def test_hdr_highlights_roll_off_to_white_at_the_peak_instead_of_clipping(tmp_pa
 
 def pq_patch_of(nits: float) -> torch.Tensor:
     """(1, 3, 16, 16) float64: the PQ signal of a grey of ``nits``."""
-    m1, m2 = 2610 / 16384, 2523 / 4096 * 128
-    c1, c2, c3 = 3424 / 4096, 2413 / 4096 * 32, 2392 / 4096 * 32
-    power = (nits / 10000.0) ** m1
-    return torch.full((1, 3, 16, 16), ((c1 + c2 * power) / (1 + c3 * power)) ** m2, dtype=torch.float64)
+    return torch.full((1, 3, 16, 16), pq_signal(nits), dtype=torch.float64)
 
 
 @pytest.mark.parametrize("light_level", [{}, {"max_cll": 4000}, {"mastering_peak_nits": 4000}])
@@ -118,13 +122,9 @@ def test_pq_highlights_reach_white_at_the_peak_the_stream_states(tmp_path, light
 def grey_nits(signal: np.ndarray, transfer: str) -> np.ndarray:
     """The display light in nits of a grey of each signal in [0, 1] (PQ's EOTF; HLG's on a 1000-nit display)."""
     if transfer == "pq":
-        m1, m2 = 2610 / 16384, 2523 / 4096 * 128
-        c1, c2, c3 = 3424 / 4096, 2413 / 4096 * 32, 2392 / 4096 * 32
-        power = signal ** (1 / m2)
-        return 10000.0 * (np.maximum(power - c1, 0.0) / (c2 - c3 * power)) ** (1 / m1)
-    a = 0.17883277
-    b, c = 1 - 4 * a, 0.5 - a * np.log(4 * a)
-    scene = np.where(signal <= 0.5, signal ** 2 / 3, (np.exp((signal - c) / a) + b) / 12)
+        power = signal ** (1 / PQ_M2)
+        return 10000.0 * (np.maximum(power - PQ_C1, 0.0) / (PQ_C2 - PQ_C3 * power)) ** (1 / PQ_M1)
+    scene = np.where(signal <= 0.5, signal ** 2 / 3, (np.exp((signal - HLG_C) / HLG_A) + HLG_B) / 12)
     return 1000.0 * scene ** 1.2
 
 
