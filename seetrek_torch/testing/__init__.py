@@ -13,5 +13,5 @@ from .scenes import OBJECT_SCENES, ObjectScene, SceneObject, project_objects, ro
 
 __all__ = ["ROOM_MIN", "ROOM_MAX", "FACES", "TEXELS_PER_METER", "FRAME_WIDTH", "Poster", "POSTERS", "Board", "photo",
            "render_room", "surface_color", "look_at", "smooth_path", "orbit_path", "pan_path", "static_path",
-           "write_video", "write_hdr_video", "write_tum_trajectory", "read_tum_trajectory", "SceneObject", "ObjectScene",
-           "OBJECT_SCENES", "project_objects", "room_diagonal"]
+           "write_video", "write_hdr_video", "write_tum_trajectory", "read_tum_trajectory", "SceneObject",
+           "ObjectScene", "OBJECT_SCENES", "project_objects", "room_diagonal"]

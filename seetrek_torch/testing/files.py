@@ -129,7 +129,8 @@ def write_hdr_video(signal: Tensor, path: str | os.PathLike, transfer: str, fps:
         raise InputError(f"write_hdr_video: transfer must be one of {sorted(_HDR_TRANSFERS)}, got {transfer!r}")
     if not (isinstance(signal, Tensor) and signal.is_floating_point() and signal.ndim == 4 and signal.shape[1] == 3
             and signal.shape[0] >= 1 and signal.shape[2] % 2 == 0 and signal.shape[3] % 2 == 0):
-        raise InputError(f"write_hdr_video: signal must be float (T, 3, H, W) with even H and W, got {describe(signal)}")
+        raise InputError(f"write_hdr_video: signal must be float (T, 3, H, W) with even H and W, "
+                         f"got {describe(signal)}")
     red, green, blue = signal.double().clamp(0.0, 1.0).unbind(1)
     luma = _BT2020_RED * red + (1.0 - _BT2020_RED - _BT2020_BLUE) * green + _BT2020_BLUE * blue
     blue_difference = (blue - luma) / (2.0 * (1.0 - _BT2020_BLUE))

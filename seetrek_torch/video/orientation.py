@@ -72,10 +72,10 @@ def display_of(frame: av.VideoFrame, stream: av.video.stream.VideoStream, name: 
 
     The display matrix is the frame's side data: FFmpeg's decoder (FFmpeg 8 in PyAV 18) attaches the
     container's (an mp4 or mov ``tkhd`` matrix) or the bitstream's (H.264/HEVC display orientation) to the
-    frames it decodes. It maps a stored pixel ``(p, q)`` (column, row) to the shown one ``(a p + c q + x, b p + d q + y)``
-    (FFmpeg's ``libavutil/display.h``, fixed point, row-major ``a b u c d v x y w``): the mp4 of a phone held
-    upright has ``b = 1, c = -1``, shown turned 90 degrees clockwise (FFmpeg's ``av_display_rotation_get``
-    and PyAV's ``frame.rotation`` call it -90, counter-clockwise), as ffmpeg's autorotation
+    frames it decodes. It maps a stored pixel ``(p, q)`` (column, row) to the shown one ``(a p + c q + x,
+    b p + d q + y)`` (FFmpeg's ``libavutil/display.h``, fixed point, row-major ``a b u c d v x y w``): the mp4
+    of a phone held upright has ``b = 1, c = -1``, shown turned 90 degrees clockwise (FFmpeg's
+    ``av_display_rotation_get`` and PyAV's ``frame.rotation`` call it -90, counter-clockwise), as ffmpeg's autorotation
     (``transpose=clock``) and players show it. A matrix that turns by other than quarter turns is shown
     turned by the nearest one, with a warning. The sample aspect ratio is the stream's (FFmpeg's
     ``av_guess_sample_aspect_ratio``: the container's, else the bitstream's); unknown counts as square,
