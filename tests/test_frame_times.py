@@ -1,5 +1,6 @@
 """Frames at the times players show them: a phone's variable frame rate, read from the stream's timestamps."""
 
+import re
 import warnings
 from pathlib import Path
 
@@ -143,3 +144,24 @@ def test_known_poses_and_bounds_go_by_the_shown_times(built_detector, slowing_wa
     assert torch.allclose(keyframe_times(result), shown, atol=1e-3)
     restored = type(analysis).from_dict(analysis.to_dict())
     assert torch.equal(restored.frame_times, analysis.frame_times)
+
+
+def test_qwen3_vl_writes_the_keyframes_own_times_at_a_variable_rate(built_detector, slowing_walk):
+    """Its ``<t seconds>`` are frames_indices / fps: on the metadata's millisecond clock they are the shown
+    times, not frame numbers over the mean rate (over a second off after the slowdown)."""
+    pytest.importorskip("transformers")
+    from tiny_hf import build
+
+    from seetrek_torch.encoding.presets import config_from_preset
+    from seetrek_torch.hf import SeeTrekProcessor
+
+    processor, _ = build("qwen3_vl")
+    wrapped = SeeTrekProcessor(processor, SeeTrek(config_from_preset("qwen3_vl", keyframes=4, interval=4,
+                                                                       detector_size=320)))
+    video, _ = slowing_walk
+    result = wrapped.encode(video)
+    text = wrapped.tokenizer.decode(wrapped([result], ["Where am I?"])["input_ids"][0])
+    written = re.findall(r"<(\d+\.\d) seconds>", text)
+    assert written == [f"{t:.1f}" for t in TIMES[result.keyframe_indices].tolist()]
+    at_mean_rate = [f"{t:.1f}" for t in (result.keyframe_indices.double() / result.analysis.fps).tolist()]
+    assert written != at_mean_rate

@@ -93,10 +93,11 @@ class SeeTrekProcessor:
     tokenizer's side when answers are given (training).
 
     Where the keyframes go in as a video, the processor gets their true times: ``video_metadata`` (the source
-    fps, the keyframes' source frame numbers, the source's length) with ``do_sample_frames=False``, so that
-    Qwen3-VL writes each keyframe's timestamp (from its frame number at the mean rate: the metadata cannot
-    carry a variable frame rate's uneven times), and a ``second_per_grid_ts`` output (Qwen2.5-VL's seconds per
-    temporal patch) is set from the keyframes' times (:func:`~seetrek_torch.hf.timing.seconds_per_temporal_patch`).
+    fps, the keyframes' source frame numbers, the source's length; for a variable frame rate the same on a
+    millisecond clock, :func:`~seetrek_torch.hf.timing.video_metadata`) with ``do_sample_frames=False``, so
+    that Qwen3-VL writes each keyframe's timestamp, and a ``second_per_grid_ts`` output (Qwen2.5-VL's seconds
+    per temporal patch) is set from the keyframes' times
+    (:func:`~seetrek_torch.hf.timing.seconds_per_temporal_patch`).
 
     Args:
         processor: a transformers ``ProcessorMixin`` with an image processor and a chat template: the

@@ -10,7 +10,7 @@ from typing import Any, Optional
 
 import torch
 
-__all__ = ["keyframe_times", "video_metadata", "seconds_per_temporal_patch"]
+__all__ = ["keyframe_times", "video_metadata", "seconds_per_temporal_patch", "MILLISECONDS"]
 
 
 def _source(result: Any) -> tuple[float, int]:
@@ -31,16 +31,34 @@ def keyframe_times(result: Any, repeat: int = 1) -> torch.Tensor:
     return times.repeat_interleave(repeat)
 
 
+MILLISECONDS = 1000.0  # the clock of the metadata of a variable frame rate's keyframes
+_SAME_TIME_S = 5e-4  # keyframe times this close to frame / fps are the constant rate's
+
+
 def video_metadata(result: Any, repeat: int = 1) -> dict[str, Any]:
     """transformers' video metadata of the keyframes' video block (``video_metadata=`` of a processor call).
 
+    Processors read a frame's time as ``frames_indices[i] / fps`` (``VideoMetadata.timestamps``: Qwen3-VL's
+    ``<t seconds>``, Kimi-K2.5's clock times) and a sampling rate as ``len(frames_indices) / total_num_frames
+    * fps``. Where the keyframes' times are their frame numbers at the rate (a constant frame rate, tensors),
+    the metadata is the source's; where they are not (a variable frame rate), it counts on a millisecond
+    clock, so that those reads give the true times and the same rate.
+
     Returns:
-        ``fps`` of the source, ``frames_indices``: the source frame number of every frame of the block (each
-        keyframe ``repeat`` times), ``total_num_frames`` and ``duration`` (seconds) of the source.
+        ``fps``: the source's, or :data:`MILLISECONDS`; ``frames_indices``: every frame of the block (each
+        keyframe ``repeat`` times) as its source frame number, or its time in whole milliseconds;
+        ``total_num_frames``: the source's frames, or its length in milliseconds; ``duration``: the source's
+        length in seconds (frames over the mean rate).
     """
     fps, num_frames = _source(result)
-    indices = result.keyframe_indices.repeat_interleave(repeat).tolist()
-    return {"fps": fps, "frames_indices": indices, "total_num_frames": num_frames, "duration": num_frames / fps}
+    duration = num_frames / fps
+    indices = result.keyframe_indices.repeat_interleave(repeat)
+    times = keyframe_times(result, repeat)
+    if bool(((times - indices.double() / fps).abs() <= _SAME_TIME_S).all()):
+        return {"fps": fps, "frames_indices": indices.tolist(), "total_num_frames": num_frames, "duration": duration}
+    ticks = (times * MILLISECONDS).round().long().tolist()
+    return {"fps": MILLISECONDS, "frames_indices": ticks, "total_num_frames": round(duration * MILLISECONDS),
+            "duration": duration}
 
 
 def seconds_per_temporal_patch(result: Any, patch: int, repeat: int = 1) -> Optional[float]:
