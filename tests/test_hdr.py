@@ -20,7 +20,7 @@ from seetrek_torch.video.decord_reader import decord_unless_turned
 from seetrek_torch.video.grey import grey_frames
 from seetrek_torch.video import pyav_reader
 from seetrek_torch.video.pyav_reader import PyAVVideo
-from seetrek_torch.video.tone_mapping import ToneMap, tone_map_of
+from seetrek_torch.video.tone_mapping import ToneMap, content_peak_nits, tone_map_of
 
 REFERENCE_WHITE_NITS = 203.0
 BT709_TO_BT2020 = np.array([[0.6274, 0.3293, 0.0433], [0.0691, 0.9195, 0.0114], [0.0164, 0.0880, 0.8956]])  # BT.2087
@@ -109,14 +109,18 @@ def pq_patch_of(nits: float) -> torch.Tensor:
     return torch.full((1, 3, 16, 16), pq_signal(nits), dtype=torch.float64)
 
 
-@pytest.mark.parametrize("light_level", [{}, {"max_cll": 4000}, {"mastering_peak_nits": 4000}])
-def test_pq_highlights_reach_white_at_the_peak_the_stream_states(tmp_path, light_level):
-    # a 1000-nit grey is the peak of a stream that states none (white), a highlight of one mastered to 4000 nits
+@pytest.mark.parametrize("light_level,mastering_peak_nits,peak", [
+    (None, None, None), ((4000, 400), None, 4000.0), (None, 4000, 4000.0), ((1500, 400), 4000, 1500.0)])
+def test_pq_highlights_reach_white_at_the_peak_the_stream_states(tmp_path, light_level, mastering_peak_nits, peak):
+    # the stated peak: MaxCLL (not MaxFALL), else the mastering display's; none: a 1000-nit grey is the peak
+    # (white), a highlight of a stream mastered brighter
     path = tmp_path / "pq.mp4"
-    write_hdr_video(pq_patch_of(1000.0), path, "pq", **light_level)
+    write_hdr_video(pq_patch_of(1000.0), path, "pq", light_level=light_level, mastering_peak_nits=mastering_peak_nits)
+    with av.open(str(path)) as container:
+        assert content_peak_nits(next(container.decode(video=0))) == peak
     with open_video(path) as source:
         grey = source.read([0])[0, :, 4:12, 4:12]
-    assert (grey == 255).all() if not light_level else (grey <= 254).all() and (grey >= 250).all()
+    assert (grey == 255).all() if peak is None else (grey <= 254).all() and (grey >= 250).all()
 
 
 def grey_nits(signal: np.ndarray, transfer: str) -> np.ndarray:
@@ -188,7 +192,10 @@ def test_a_phone_held_upright_hdr_video_comes_out_turned_and_tone_mapped(tmp_pat
     write_hdr_video(signal, tmp_path / "plain.mp4", "hlg")
     write_hdr_video(signal, tmp_path / "upright.mp4", "hlg", display_matrix=upright)
     with open_video(tmp_path / "plain.mp4") as source:
-        expected = torch.rot90(source.read(range(6)), k=-1, dims=(2, 3))
+        plain = source.read(range(6))
+    error = (insides(plain).int() - insides(sdr_picture(6)).int()).abs()  # B-frames in their shown order
+    assert error.float().mean() <= 1.0 and error.max() <= 3
+    expected = torch.rot90(plain, k=-1, dims=(2, 3))
     with av.open(str(tmp_path / "upright.mp4")) as container:
         assert container.streams.video[0].codec_context.has_b_frames
     with open_video(tmp_path / "upright.mp4") as source:

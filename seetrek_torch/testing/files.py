@@ -104,7 +104,7 @@ _BT2020_RED, _BT2020_BLUE = 0.2627, 0.0593  # BT.2020's luma coefficients
 
 
 def write_hdr_video(signal: Tensor, path: str | os.PathLike, transfer: str, fps: float = 30, *,
-                    max_cll: int | None = None, mastering_peak_nits: int | None = None,
+                    light_level: tuple[int, int] | None = None, mastering_peak_nits: int | None = None,
                     matrix_tagged: bool = True, display_matrix: Sequence[int] | None = None) -> None:
     """Encode HDR frames as a phone records them: HEVC Main 10 (lossless, with B-frames where there are 3 frames or
     more: FFmpeg's mp4 muxer refuses x265's shorter ones), 4:2:0, BT.2020, HLG or PQ tagged.
@@ -118,7 +118,7 @@ def write_hdr_video(signal: Tensor, path: str | os.PathLike, transfer: str, fps:
         path: output file (``.mp4``, ``.mkv``).
         transfer: ``"hlg"`` or ``"pq"``, written into the stream's colour tags.
         fps: frame rate.
-        max_cll: the content light level's MaxCLL in nits, written as HDR10's SEI (None: none).
+        light_level: the content light level, ``(MaxCLL, MaxFALL)`` in nits, written as HDR10's SEI (None: none).
         mastering_peak_nits: the mastering display's peak luminance in nits, with BT.2020's primaries and a
             0.005-nit black, written as HDR10's SEI (None: none).
         matrix_tagged: whether the stream names its colour matrix (False: unspecified, as some tools write).
@@ -141,8 +141,8 @@ def write_hdr_video(signal: Tensor, path: str | os.PathLike, transfer: str, fps:
         stream = container.add_stream("libx265", rate=rate)
         stream.height, stream.width, stream.pix_fmt = height, width, "yuv420p10le"
         params = f"lossless=1:bframes={2 if signal.shape[0] >= 3 else 0}:log-level=error"
-        if max_cll is not None:
-            params += f":max-cll={int(max_cll)},{int(max_cll)}"
+        if light_level is not None:
+            params += f":max-cll={int(light_level[0])},{int(light_level[1])}"
         if mastering_peak_nits is not None:  # chromaticities in 0.00002, luminances in 0.0001 nits
             params += (":master-display=G(8500,39850)B(6550,2300)R(35400,14600)WP(15635,16450)"
                        f"L({int(mastering_peak_nits) * 10000},50)")

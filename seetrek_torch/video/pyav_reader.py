@@ -52,7 +52,8 @@ from .watchdog import beat
 
 _GREY16 = "gray16le" if sys.byteorder == "little" else "gray16be"  # read back as native uint16
 _GBRP16 = "gbrp16le" if sys.byteorder == "little" else "gbrp16be"
-_UNSPECIFIED_MATRIX, _BT2020_MATRIX = 2, 9  # FFmpeg's AVColorSpace codes
+_UNSPECIFIED_MATRIX = 2  # FFmpeg's AVColorSpace code of a frame's unspecified matrix
+_BT2020_MATRIX = 9  # swscale's SWS_CS_BT2020, the code PyAV's reformat takes for BT.2020's non-constant luminance
 
 
 class PyAVVideo(VideoSource):

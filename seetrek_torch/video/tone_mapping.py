@@ -113,8 +113,11 @@ class ToneMap:
         roots = torch.arange(_ENCODE_STEPS + 1, dtype=torch.float64) / _ENCODE_STEPS
         encode = (roots.pow(2.0 / SDR_GAMMA) * 255.0).round().to(torch.uint8)
         peak = max(peak_nits, REFERENCE_WHITE_NITS) / REFERENCE_WHITE_NITS
-        return cls(transfer, peak, to_bt709.float().numpy(), source[1].float().numpy(),
-                   _signal_to_light(signal, transfer).float().numpy(), encode.numpy())
+        tables = [to_bt709.float().numpy(), source[1].float().numpy(),
+                  _signal_to_light(signal, transfer).float().numpy(), encode.numpy()]
+        for table in tables:  # shared by every stream of the kind (the cache)
+            table.flags.writeable = False
+        return cls(transfer, peak, *tables)
 
     def __call__(self, signal: np.ndarray) -> Tensor:
         """SDR frame of an HDR one.
