@@ -403,20 +403,22 @@ def _rgb48(frame: av.VideoFrame, height: int, width: int, reformatter: VideoRefo
     swscale's BT.601."""
     matrix = _BT2020_MATRIX if frame.colorspace == _UNSPECIFIED_MATRIX else None  # None: the frame's own
     planar = reformatter.reformat(frame, format=_GBRP16, width=width, height=height, src_colorspace=matrix)
-    rgb = np.empty((3, height, width), dtype=np.uint16)
-    for channel, plane in zip((1, 2, 0), planar.planes):  # green, blue, red
-        rows = np.frombuffer(plane, dtype=np.uint16).reshape(plane.height, plane.line_size // 2)
-        rgb[channel] = rows[:, :width]
-    return rgb
+    return _rgb_of_planes(planar, np.uint16)
 
 
 def _planar_rgb(frame: av.VideoFrame, reformatter: VideoReformatter) -> Tensor:
     """uint8 ``(3, H, W)`` through FFmpeg's planar RGB (``gbrp``), whose planes are copied as they are."""
-    planar = reformatter.reformat(frame, format="gbrp")
-    rgb = torch.empty(3, frame.height, frame.width, dtype=torch.uint8)
-    for channel, plane in zip((1, 2, 0), planar.planes):  # gbrp stores green, blue, red
-        rows = torch.frombuffer(plane, dtype=torch.uint8).view(plane.height, plane.line_size)
-        rgb[channel].copy_(rows[:, : frame.width])
+    return torch.from_numpy(_rgb_of_planes(reformatter.reformat(frame, format="gbrp"), np.uint8))
+
+
+def _rgb_of_planes(planar: av.VideoFrame, dtype: type) -> np.ndarray:
+    """``(3, H, W)`` RGB of a planar ``gbrp`` / ``gbrp16`` frame with samples of ``dtype``, its planes copied
+    without their row padding."""
+    rgb = np.empty((3, planar.height, planar.width), dtype=dtype)
+    size = np.dtype(dtype).itemsize
+    for channel, plane in zip((1, 2, 0), planar.planes):  # stored green, blue, red
+        rows = np.frombuffer(plane, dtype=dtype).reshape(plane.height, plane.line_size // size)
+        rgb[channel] = rows[:, : planar.width]
     return rgb
 
 
