@@ -10,6 +10,8 @@ from typing import Any, Optional
 
 import torch
 
+from ..video.source import STEADY_S
+
 __all__ = ["keyframe_times", "video_metadata", "seconds_per_temporal_patch", "MILLISECONDS"]
 
 
@@ -32,7 +34,6 @@ def keyframe_times(result: Any, repeat: int = 1) -> torch.Tensor:
 
 
 MILLISECONDS = 1000.0  # the clock of the metadata of a variable frame rate's keyframes
-_SAME_TIME_S = 5e-4  # keyframe times this close to frame / fps are the constant rate's
 
 
 def video_metadata(result: Any, repeat: int = 1) -> dict[str, Any]:
@@ -40,7 +41,8 @@ def video_metadata(result: Any, repeat: int = 1) -> dict[str, Any]:
 
     Processors read a frame's time as ``frames_indices[i] / fps`` (``VideoMetadata.timestamps``: Qwen3-VL's
     ``<t seconds>``, Kimi-K2.5's clock times) and a sampling rate as ``len(frames_indices) / total_num_frames
-    * fps``. Where the keyframes' times are their frame numbers at the rate (a constant frame rate, tensors),
+    * fps``. Where the keyframes' times are their frame numbers at the rate (within
+    :data:`~seetrek_torch.video.source.STEADY_S`: a constant frame rate, tensors),
     the metadata is the source's; where they are not (a variable frame rate), it counts on a millisecond
     clock, so that those reads give the true times and the same rate.
 
@@ -54,7 +56,7 @@ def video_metadata(result: Any, repeat: int = 1) -> dict[str, Any]:
     duration = num_frames / fps
     indices = result.keyframe_indices.repeat_interleave(repeat)
     times = keyframe_times(result, repeat)
-    if bool(((times - indices.double() / fps).abs() <= _SAME_TIME_S).all()):
+    if bool(((times - indices.double() / fps).abs() <= STEADY_S).all()):
         return {"fps": fps, "frames_indices": indices.tolist(), "total_num_frames": num_frames, "duration": duration}
     ticks = (times * MILLISECONDS).round().long().tolist()
     return {"fps": MILLISECONDS, "frames_indices": ticks, "total_num_frames": round(duration * MILLISECONDS),
