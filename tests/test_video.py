@@ -180,6 +180,56 @@ def test_files_without_frames(tmp_path):
         open_video(audio)
 
 
+def still_picture_stream(container, disposition: int = 0):
+    """A one-frame MJPEG video stream added to ``container``, and the packets of its picture."""
+    stream = container.add_stream("mjpeg", rate=1)
+    stream.width, stream.height, stream.pix_fmt = 64, 48, "yuvj420p"
+    stream.disposition = disposition
+    picture = av.VideoFrame.from_ndarray(np.full((48, 64, 3), 90, np.uint8), format="rgb24")
+    return [*stream.encode(picture.reformat(format="yuvj420p")), *stream.encode(None)]
+
+
+@pytest.mark.parametrize("reader", READERS)
+def test_a_still_track_ahead_of_the_video_is_passed_over(clip, reader, tmp_path):
+    """Matroska with a one-frame picture track first: every reader gives the video players show (FFmpeg's
+    best stream, which decord reads too), not the picture."""
+    path = tmp_path / "still_first.mkv"
+    with av.open(str(clip)) as source, av.open(str(path), "w") as container:
+        picture = still_picture_stream(container)  # every stream is added before the first packet is written
+        stream = container.add_stream_from_template(source.streams.video[0])
+        container.mux(picture)
+        for packet in source.demux(source.streams.video[0]):
+            if packet.dts is not None:
+                packet.stream = stream
+                container.mux(packet)
+    with av.open(str(path)) as written:
+        assert [stream.codec_context.name for stream in written.streams.video] == ["mjpeg", "h264"]
+    with open_video(path, reader=reader) as source, open_video(clip, reader="pyav") as plain:
+        assert (source.info.num_frames, source.info.size) == (NUM_FRAMES, (HEIGHT, WIDTH))
+        assert torch.equal(scan(source, 4)[1], scan(plain, 4)[1])
+        assert torch.equal(source.read([9, 30]), plain.read([9, 30]))
+
+
+def test_a_song_with_cover_art_is_not_a_video(tmp_path):
+    """An mp3 whose only picture is its cover art (ID3's APIC, a video stream to FFmpeg): no reader takes
+    the picture for a one-frame video."""
+    path = tmp_path / "song.mp3"
+    with av.open(str(path), "w") as container:
+        audio = container.add_stream("libmp3lame", rate=16000)
+        audio.layout = "mono"
+        container.mux(still_picture_stream(container, av.stream.Disposition.attached_pic))
+        silence = av.AudioFrame.from_ndarray(np.zeros((1, 16000), np.float32), format="fltp", layout="mono")
+        silence.sample_rate = 16000
+        for packet in [*audio.encode(silence), *audio.encode(None)]:
+            container.mux(packet)
+    with av.open(str(path)) as written:
+        assert [stream.disposition for stream in written.streams.video] == [av.stream.Disposition.attached_pic]
+    for reader in READERS:
+        with pytest.raises(VideoReadError, match="only cover art") as caught:
+            open_video(path, reader=reader)
+        assert str(path) in str(caught.value)
+
+
 def test_av1_falls_back_to_pyav(frames, tmp_path):
     path = tmp_path / "clip_av1.mkv"
     write_video(frames, path, codec="libsvtav1", crf=20)

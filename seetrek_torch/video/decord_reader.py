@@ -10,7 +10,8 @@ decord's reads land a frame off on ``Megamind.avi`` too, which is not looked for
 re-encoding keeps the frames before the cut, which its edit list discards: decord counts them and, past the
 frames shown, returns neighbours "recovered" in their place, so such files are read with PyAV too. decord
 gives HDR frames (HLG, PQ) as they are stored; PyAV's reader tone-maps them to SDR as players do
-(:mod:`~.tone_mapping`), so they are read with PyAV too.
+(:mod:`~.tone_mapping`), so they are read with PyAV too, and so are files whose best video stream (the
+one decord reads) is cover art rather than the video players show (:mod:`~.streams`).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from .orientation import Display, display_of
 from .packets import CHECKED_FRAMES, demux, pts_decrease, pts_in_decode_order
 from .pyav_reader import PyAVVideo
 from .source import VideoInfo, VideoSource
+from .streams import decords_stream, shown_stream
 from .tone_mapping import is_hdr
 from .watchdog import beat
 
@@ -50,10 +52,14 @@ def decord_unless_turned(path: str, threads: int | None) -> VideoSource:
     A cut file: packets its edit list discards come before the first frame shown, which is decoded anyway.
 
     An HDR file: its first frame's transfer tag.
+
+    A file whose shown video stream is not the one decord reads (:func:`~.streams.shown_stream`: decord
+    would read the cover art of a file whose best stream is that).
     """
     try:
         with av.open(path) as container:
-            stream = container.streams.video[0]
+            stream = shown_stream(container)
+            elsewhere = stream is not decords_stream(container)
             stream.thread_count = 1
             packets, timestamps, first, cut = demux(container), [], None, False
             for packet in packets:  # container.decode(stream), noting the pts of the frames' packets
@@ -71,11 +77,13 @@ def decord_unless_turned(path: str, threads: int | None) -> VideoSource:
                 stream.codec_context.has_b_frames, itertools.chain(timestamps, later))
         if misordered:  # confirmed where the decoder's output reorders them (not where no B-frame was used)
             with av.open(path) as container:
-                container.streams.video[0].thread_count = 1
-                misordered = pts_decrease(itertools.islice(container.decode(video=0), CHECKED_FRAMES))
-    except (av.FFmpegError, UnicodeDecodeError, IndexError):  # decord reports what it makes of the file
-        display, misordered, cut, hdr = Display(), False, False, False
-    return DecordVideo(path) if display.is_plain and not (misordered or cut or hdr) else PyAVVideo(path, threads)
+                stream = shown_stream(container)
+                stream.thread_count = 1
+                misordered = pts_decrease(itertools.islice(container.decode(stream), CHECKED_FRAMES))
+    except (av.FFmpegError, UnicodeDecodeError):  # decord reports what it makes of the file
+        display, misordered, cut, hdr, elsewhere = Display(), False, False, False, False
+    decord_reads_right = display.is_plain and not (misordered or cut or hdr or elsewhere)
+    return DecordVideo(path) if decord_reads_right else PyAVVideo(path, threads)
 
 
 class DecordVideo(VideoSource):

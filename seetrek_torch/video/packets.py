@@ -13,12 +13,13 @@ from typing import Iterable, Iterator
 
 import av
 
+from .streams import shown_stream
 from .watchdog import beat
 
 
 def demux(container: av.container.InputContainer) -> Iterator[av.Packet]:
-    """The packets of the first video stream, each one a sign of progress for the watchdog."""
-    for packet in container.demux(container.streams.video[0]):
+    """The packets of the shown video stream, each one a sign of progress for the watchdog."""
+    for packet in container.demux(shown_stream(container)):
         beat()
         yield packet
 

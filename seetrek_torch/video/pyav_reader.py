@@ -46,6 +46,7 @@ from .grey import grey_frames
 from .orientation import display_of
 from .packets import CHECKED_FRAMES, demux, pts_decrease, pts_in_decode_order
 from .source import VideoInfo, VideoSource
+from .streams import shown_stream
 from .tone_mapping import content_peak_nits, tone_map_of
 from .watchdog import beat
 
@@ -74,7 +75,7 @@ class PyAVVideo(VideoSource):
         self._pts_are_decode_order = False
         self._skipping_is_safe = True
         with self._open() as container:
-            stream = container.streams.video[0]
+            stream = shown_stream(container)
             rate = stream.average_rate or stream.guessed_rate or stream.base_rate
             if not rate:
                 raise VideoReadError(f"{path}: the video stream has no frame rate")
@@ -103,15 +104,16 @@ class PyAVVideo(VideoSource):
         super().__init__(VideoInfo(float(rate), len(self._timestamps), height, width, name))
 
     def _open(self, one_thread: bool = False) -> av.container.InputContainer:
-        """Open the file with threaded decoding of its first video stream (one FFmpeg thread if ``one_thread``)."""
+        """Open the file with threaded decoding of its shown video stream (one FFmpeg thread if ``one_thread``)."""
         try:
             container = av.open(self._path)
         except (av.FFmpegError, UnicodeDecodeError) as error:
             raise VideoReadError(f"{self._path}: cannot be read as a video ({error})") from error
-        if not container.streams.video:
+        try:
+            stream = shown_stream(container)
+        except VideoReadError:
             container.close()
-            raise VideoReadError(f"{self._path}: the file has no video stream")
-        stream = container.streams.video[0]
+            raise
         stream.thread_type = "AUTO"
         threads = 1 if one_thread else self._threads
         if threads is not None:
@@ -125,7 +127,7 @@ class PyAVVideo(VideoSource):
         ``skippable(packet)``: whether the decoder may skip the packet's frame if no other frame
         references it (FFmpeg's ``skip_frame``, set packet by packet).
         """
-        stream = container.streams.video[0]
+        stream = shown_stream(container)
         try:
             if skippable is None:
                 frames = container.decode(stream)
@@ -323,7 +325,7 @@ class PyAVVideo(VideoSource):
         found: dict[int, Tensor] = {}
         reformatter = VideoReformatter()
         with self._open(one_thread=concurrent) as container:
-            stream = container.streams.video[0]
+            stream = shown_stream(container)
             decoded, current = None, -1  # frame iterator and index of the frame it produced last
             for target in indices:
                 if target >= len(timestamps):
@@ -373,7 +375,7 @@ class PyAVVideo(VideoSource):
         unknown (None), which makes scans decode and count every frame, and reads decode from the start.
         """
         with self._open() as container:
-            reorders = container.streams.video[0].codec_context.has_b_frames
+            reorders = shown_stream(container).codec_context.has_b_frames
             packets = [(packet.pts, bool(packet.is_keyframe)) for packet in demux(container)
                        if packet.size and not packet.is_discard]
         timestamps = [pts for pts, _ in packets]
