@@ -66,7 +66,9 @@ class SeeTrekConfig:
         decoder_threads: FFmpeg threads decoding a file with PyAV; None lets FFmpeg choose. 1 by
             default: the analysis keeps every core busy anyway, and one decoder thread spends a quarter
             less CPU time than FFmpeg's frame threads (2-minute walk: 1.6 s less wall time).
-        chunk_size: sampled frames decoded and processed together.
+        chunk_size: sampled frames decoded and processed together, at most: frames larger than full HD come
+            in chunks of fewer, whose RGB stays within 4 full-HD frames (at 3840x2160 one frame a chunk), which
+            bounds the analysis's memory (3840x2160: 1.6 GB peak with 8 a chunk, 1.1-1.15 GB with 1 or 2).
         preset: name or path of a preset in ``transforms/`` (prompt sentences and image options).
         show_progress: draw a progress bar over frames.
         objects: beyond the paper: place the detected objects in 3D and merge them into instances

@@ -11,8 +11,10 @@ from conftest import SAMPLE
 from seetrek_torch import InputError, SeeTrek, SeeTrekResult, VideoAnalysis, VideoReadError, analyze_video
 from seetrek_torch.encoding.colors import trajectory_colors
 from seetrek_torch.encoding.markers import marker_geometry
+from seetrek_torch.pipeline import analysis
 from seetrek_torch.semantics.selection import select_keyframes, valid_mask
 from seetrek_torch.testing import read_tum_trajectory
+from seetrek_torch.video import VideoSource
 
 INTRINSICS = json.loads((SAMPLE.parent / "room_intrinsics.json").read_text())
 
@@ -92,6 +94,26 @@ def test_detection_stride_detects_every_nth_sampled_frame_and_picks_among_them(s
     assert torch.equal(restored.detected, a.detected)
     with pytest.raises(InputError, match="detected"):
         VideoAnalysis(**{**vars(a), "detected": a.detected[1:]})
+
+
+def test_frames_larger_than_the_chunk_budget_come_in_smaller_chunks(sample_result, monkeypatch):
+    """A chunk's RGB stays within CHUNK_BYTES (here 3 of the sample's frames, as 4 full-HD frames bound
+    chunks of 3840x2160 video to one frame): the chunks of 8 asked for come as 3, with the same analysis."""
+    full = sample_result.analysis
+    height, width = full.size
+    monkeypatch.setattr(analysis, "CHUNK_BYTES", 3 * 3 * height * width + 1)
+    lengths = []
+    scan = VideoSource.iter_sampled_with_grey
+
+    def recorded(source, *args, **kwargs):
+        for chunk in scan(source, *args, **kwargs):
+            lengths.append(len(chunk[0]))
+            yield chunk
+
+    monkeypatch.setattr(VideoSource, "iter_sampled_with_grey", recorded)
+    a = SeeTrek(intrinsics=INTRINSICS, chunk_size=8).analyze(SAMPLE)
+    assert set(lengths[:-1]) == {3} and sum(lengths) == len(full)
+    assert torch.equal(a.positions, full.positions) and a.class_sets == full.class_sets
 
 
 def test_feature_thread_gives_the_same_analysis(sample_result):

@@ -29,6 +29,9 @@ from .results import VideoAnalysis
 __all__ = ["CameraTracker", "track_camera", "analyze_source"]
 
 _TRIM_EVERY = 8  # chunks between heap trims: bounds the free holes at ~40 MB, costs < 1% of the time
+# RGB bytes of a chunk at most: 4 full-HD frames. Up to ~8 chunks are in flight (decoded ahead, described,
+# waiting for a detector), so at 3840x2160 chunks of 8 frames held ~1.0 GB above the models' own memory.
+CHUNK_BYTES = 4 * 1920 * 1080 * 3
 
 
 class CameraTracker:
@@ -75,14 +78,20 @@ class CameraTracker:
         return rotations.float(), centers.float(), status
 
 
+def frames_per_chunk(chunk_size: int, height: int, width: int) -> int:
+    """``chunk_size``, or fewer frames (at least one) where their RGB would pass :data:`CHUNK_BYTES`."""
+    return max(1, min(chunk_size, CHUNK_BYTES // (3 * height * width)))
+
+
 def _sampled_chunks(source, config: SeeTrekConfig, grey_size: Optional[tuple[int, int]], progress):
-    """(indices, RGB, grey) of every ``config.interval``-th frame in chunks, advancing ``progress`` by source
-    frames; grey is None where ``grey_size`` is (no odometry runs)."""
+    """(indices, RGB, grey) of every ``config.interval``-th frame in chunks of :func:`frames_per_chunk`,
+    advancing ``progress`` by source frames; grey is None where ``grey_size`` is (no odometry runs)."""
+    size = frames_per_chunk(config.chunk_size, source.info.height, source.info.width)
     if grey_size is None:
-        rgb = source.iter_sampled(config.interval, config.chunk_size)
+        rgb = source.iter_sampled(config.interval, size)
         chunks = ((indices, frames, None) for indices, frames in rgb)
     else:
-        chunks = source.iter_sampled_with_grey(config.interval, grey_size, config.chunk_size)
+        chunks = source.iter_sampled_with_grey(config.interval, grey_size, size)
     for chunk_indices, frames, grey in chunks:
         if progress is not None:
             progress.update(int(frames.shape[0]) * config.interval)
