@@ -230,6 +230,29 @@ def test_a_song_with_cover_art_is_not_a_video(tmp_path):
         assert str(path) in str(caught.value)
 
 
+@pytest.mark.parametrize("reader", READERS)
+def test_a_stream_cut_between_keyframes_counts_and_reads_the_frames_shown(frames, reader, tmp_path):
+    """An MPEG-TS recording that starts inside a group of pictures: FFmpeg drops the first frames, whose
+    references are missing. Before any scan, the count and reads by index are of the frames shown (the
+    packets counted them too: reads landed on later frames, and decord's scan repeated the last one)."""
+    whole = tmp_path / "whole.ts"
+    write_video(frames, whole, crf=12, options={"g": "12", "bf": "2"})
+    data = whole.read_bytes()
+    cut = tmp_path / "cut.ts"
+    cut.write_bytes(data[len(data) // 3 // 188 * 188:])  # on a transport packet's boundary
+    with av.open(str(cut)) as container:
+        shown = torch.from_numpy(np.stack([frame.to_ndarray(format="rgb24") for frame in container.decode(video=0)]))
+        shown = shown.permute(0, 3, 1, 2)
+    with av.open(str(cut)) as container:
+        assert sum(1 for packet in container.demux(video=0) if packet.size) > len(shown)  # frames were dropped
+    with open_video(cut, reader=reader) as source:
+        assert source.info.num_frames == len(shown)
+        wanted = [0, 5, len(shown) - 1]
+        assert torch.equal(source.read(wanted), shown[wanted])  # before any scan
+        indices, decoded = scan(source, 3)
+        assert torch.equal(decoded, shown[indices]) and source.info.num_frames == len(shown)
+
+
 def test_av1_falls_back_to_pyav(frames, tmp_path):
     path = tmp_path / "clip_av1.mkv"
     write_video(frames, path, codec="libsvtav1", crf=20)
@@ -490,7 +513,6 @@ def test_a_stream_that_may_reorder_but_used_no_b_frames_keeps_the_fast_paths(fra
     expected = decode_packed(path)
     wanted = [37, 5, 22, 5, 2, 39]
     with open_video(path) as source:
-        source._index_packets()
         assert source._timestamps_identify_frames() and source._seekable()
         assert torch.equal(source.read(wanted), expected[wanted])
         indices, decoded = scan(source, 4)

@@ -53,6 +53,11 @@ def decord_unless_turned(path: str, threads: int | None) -> VideoSource:
 
     An HDR file: its first frame's transfer tag.
 
+    A stream cut between keyframes (an MPEG-TS recording that starts inside a group of pictures): its first
+    packets' frames lack their references and are dropped by the decoder, which decord counts all the same
+    (its scan of such a file repeats the last frame in their place), seen as packets before the first frame
+    decoded whose pts come before its.
+
     A file whose shown video stream is not the one decord reads (:func:`~.streams.shown_stream`: decord
     would read the cover art of a file whose best stream is that).
     """
@@ -71,6 +76,9 @@ def decord_unless_turned(path: str, threads: int | None) -> VideoSource:
                     first = frames[0]
                     break
             display = display_of(first, stream, path) if first is not None else Display()
+            # frames before the first the decoder gives never show (a stream cut between keyframes)
+            dropped = first is not None and first.pts is not None and any(
+                pts is not None and pts < first.pts for pts in timestamps)
             hdr = first is not None and is_hdr(first.color_trc)
             later = (packet.pts for packet in packets if packet.size and not packet.is_discard)
             misordered = display.is_plain and not hdr and first is not None and pts_in_decode_order(
@@ -81,8 +89,8 @@ def decord_unless_turned(path: str, threads: int | None) -> VideoSource:
                 stream.thread_count = 1
                 misordered = pts_decrease(itertools.islice(container.decode(stream), CHECKED_FRAMES))
     except (av.FFmpegError, UnicodeDecodeError):  # decord reports what it makes of the file
-        display, misordered, cut, hdr, elsewhere = Display(), False, False, False, False
-    decord_reads_right = display.is_plain and not (misordered or cut or hdr or elsewhere)
+        display, misordered, cut, hdr, elsewhere, dropped = Display(), False, False, False, False, False
+    decord_reads_right = display.is_plain and not (misordered or cut or hdr or elsewhere or dropped)
     return DecordVideo(path) if decord_reads_right else PyAVVideo(path, threads)
 
 

@@ -100,7 +100,7 @@ class PyAVVideo(VideoSource):
         # the container states includes the packets an mp4 edit list discards (a cut of 90 frames that shows
         # 60 says 90), and one estimated from the stated duration at the declared rate is wrong at a variable
         # rate (45 frames written at 15 and then 6 a second in Matroska, declared 30: 155)
-        self._index_packets()
+        self._index_packets(first.pts)
         super().__init__(VideoInfo(float(rate), len(self._timestamps), height, width, name))
 
     def _open(self, one_thread: bool = False) -> av.container.InputContainer:
@@ -270,10 +270,8 @@ class PyAVVideo(VideoSource):
         return None
 
     def _timestamps_identify_frames(self) -> bool:
-        """Whether every frame has a pts of its own whose place is known (demuxing the file first when no
-        scan came before): not for pts that are decode timestamps until a scan has decoded every frame."""
-        if self._timestamps is None:
-            self._index_packets()
+        """Whether every frame has a pts of its own whose place is known: not for pts that are decode
+        timestamps until a scan has decoded every frame."""
         timestamps = self._timestamps
         return None not in timestamps and len(set(timestamps)) == len(timestamps)
 
@@ -367,12 +365,16 @@ class PyAVVideo(VideoSource):
                     break
         return found
 
-    def _index_packets(self) -> None:
+    def _index_packets(self, first_shown: int | None) -> None:
         """Frame timestamps and keyframe flags from the packets, without decoding.
 
         Sorting the pts puts the frames in presentation order, unless the pts are decode timestamps on a
         stream whose decoder reorders frames (:func:`pts_in_decode_order`): then the timestamps are left
         unknown (None), which makes scans decode and count every frame, and reads decode from the start.
+
+        Packets whose pts come before ``first_shown``, the pts of the first frame the decoder gives, are
+        never shown: a stream cut inside a group of pictures (an MPEG-TS recording that starts between
+        keyframes) begins with frames whose references are missing, which FFmpeg drops.
         """
         with self._open() as container:
             reorders = shown_stream(container).codec_context.has_b_frames
@@ -383,6 +385,8 @@ class PyAVVideo(VideoSource):
             timestamps, self._pts_are_decode_order = [None] * len(packets), True
         elif None not in timestamps:
             packets.sort()  # decode order to presentation order
+            if first_shown is not None:
+                packets = [packet for packet in packets if packet[0] >= first_shown]
             timestamps = [pts for pts, _ in packets]
         self._timestamps = timestamps
         self._keyframes = [is_key for _, is_key in packets]
