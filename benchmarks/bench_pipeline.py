@@ -234,10 +234,12 @@ def job_decode(spec: dict[str, Any]) -> dict[str, Any]:
     """PyAV threaded decoding of every frame, every ``interval``-th converted to an RGB array."""
     import av
 
+    from seetrek_torch.video.streams import shown_stream
+
     clock = Clock()
     frames = sampled = 0
     with av.open(spec["video"]) as container:
-        stream = container.streams.video[0]
+        stream = shown_stream(container)  # the stream the library reads
         stream.thread_type = "AUTO"
         for index, frame in enumerate(container.decode(stream)):
             if index % spec["interval"] == 0:
@@ -362,8 +364,10 @@ def prepare_video(args: argparse.Namespace) -> dict[str, Any]:
     if args.video is not None:
         import av
 
+        from seetrek_torch.video.streams import shown_stream
+
         with av.open(str(args.video)) as container:
-            stream = container.streams.video[0]
+            stream = shown_stream(container)
             return {"path": str(args.video), "rendered": False, "frames": stream.frames,
                     "fps": float(stream.average_rate or 0), "size": [stream.height, stream.width]}
     from sequences import FPS, render

@@ -189,21 +189,30 @@ def still_picture_stream(container, disposition: int = 0):
     return [*stream.encode(picture.reformat(format="yuvj420p")), *stream.encode(None)]
 
 
-@pytest.mark.parametrize("reader", READERS)
-def test_a_still_track_ahead_of_the_video_is_passed_over(clip, reader, tmp_path):
-    """Matroska with a one-frame picture track first: every reader gives the video players show (FFmpeg's
-    best stream, which decord reads too), not the picture."""
-    path = tmp_path / "still_first.mkv"
-    with av.open(str(clip)) as source, av.open(str(path), "w") as container:
-        picture = still_picture_stream(container)  # every stream is added before the first packet is written
-        stream = container.add_stream_from_template(source.streams.video[0])
-        container.mux(picture)
+def remux(source_path, path, picture: bool = False) -> None:
+    """Copy the video packets of ``source_path`` to ``path``, after a one-frame picture track flagged
+    default if ``picture`` (FFmpeg's best stream then: the flag outranks the frame count)."""
+    with av.open(str(source_path)) as source, av.open(str(path), "w") as container:
+        still = still_picture_stream(container, av.stream.Disposition.default) if picture else []
+        stream = container.add_stream_from_template(source.streams.video[0])  # all streams before any packet
+        stream.disposition = 0
+        container.mux(still)
         for packet in source.demux(source.streams.video[0]):
-            if packet.dts is not None:
+            if packet.size:
                 packet.stream = stream
                 container.mux(packet)
+
+
+@pytest.mark.parametrize("suffix", [".mkv", ".mp4"])
+@pytest.mark.parametrize("reader", READERS)
+def test_a_still_track_ahead_of_the_video_is_passed_over(clip, reader, suffix, tmp_path):
+    """A one-frame picture track first, flagged default: every reader gives the video players show, not
+    the picture that FFmpeg ranks best (and that decord's own FFmpeg may pick)."""
+    path = (tmp_path / "still_first").with_suffix(suffix)
+    remux(clip, path, picture=True)
     with av.open(str(path)) as written:
         assert [stream.codec_context.name for stream in written.streams.video] == ["mjpeg", "h264"]
+        assert written.streams.best("video").codec_context.name == "mjpeg"
     with open_video(path, reader=reader) as source, open_video(clip, reader="pyav") as plain:
         assert (source.info.num_frames, source.info.size) == (NUM_FRAMES, (HEIGHT, WIDTH))
         assert torch.equal(scan(source, 4)[1], scan(plain, 4)[1])
@@ -230,19 +239,42 @@ def test_a_song_with_cover_art_is_not_a_video(tmp_path):
         assert str(path) in str(caught.value)
 
 
+def decoded_frames(path) -> torch.Tensor:
+    """uint8 ``(T, 3, H, W)``: every frame FFmpeg gives, through its packed RGB."""
+    with av.open(str(path)) as container:
+        shown = np.stack([frame.to_ndarray(format="rgb24") for frame in container.decode(video=0)])
+    return torch.from_numpy(shown).permute(0, 3, 1, 2)
+
+
 @pytest.mark.parametrize("reader", READERS)
-def test_a_stream_cut_between_keyframes_counts_and_reads_the_frames_shown(frames, reader, tmp_path):
-    """An MPEG-TS recording that starts inside a group of pictures: FFmpeg drops the first frames, whose
-    references are missing. Before any scan, the count and reads by index are of the frames shown (the
-    packets counted them too: reads landed on later frames, and decord's scan repeated the last one)."""
+def test_transport_streams_give_the_frames_shown(frames, reader, tmp_path):
+    """MPEG-TS, whose first group of pictures decord skips (repeating the last frame in its place)."""
+    path = tmp_path / "clip.ts"
+    write_video(frames, path, crf=12, options={"g": "12", "bf": "2"})
+    shown = decoded_frames(path)
+    with open_video(path, reader=reader) as source:
+        wanted = [0, 5, NUM_FRAMES - 1]
+        assert source.info.num_frames == NUM_FRAMES and torch.equal(source.read(wanted), shown[wanted])
+        indices, decoded = scan(source, 3)
+        assert torch.equal(decoded, shown[indices])
+
+
+@pytest.mark.parametrize("suffix", [".ts", ".mkv"])
+@pytest.mark.parametrize("reader", READERS)
+def test_a_stream_cut_between_keyframes_counts_and_reads_the_frames_shown(frames, reader, suffix, tmp_path):
+    """A recording that starts inside a group of pictures (MPEG-TS cut on a transport packet's boundary,
+    and its packets remuxed to Matroska): FFmpeg drops the first frames, whose references are missing.
+    Before any scan, the count and reads by index are of the frames shown (the packets counted them too:
+    reads landed on later frames, and decord's scan repeated the last one)."""
     whole = tmp_path / "whole.ts"
     write_video(frames, whole, crf=12, options={"g": "12", "bf": "2"})
     data = whole.read_bytes()
     cut = tmp_path / "cut.ts"
-    cut.write_bytes(data[len(data) // 3 // 188 * 188:])  # on a transport packet's boundary
-    with av.open(str(cut)) as container:
-        shown = torch.from_numpy(np.stack([frame.to_ndarray(format="rgb24") for frame in container.decode(video=0)]))
-        shown = shown.permute(0, 3, 1, 2)
+    cut.write_bytes(data[len(data) // 3 // 188 * 188:])
+    if suffix == ".mkv":
+        remux(cut, tmp_path / "cut.mkv")
+        cut = tmp_path / "cut.mkv"
+    shown = decoded_frames(cut)
     with av.open(str(cut)) as container:
         assert sum(1 for packet in container.demux(video=0) if packet.size) > len(shown)  # frames were dropped
     with open_video(cut, reader=reader) as source:

@@ -10,8 +10,9 @@ decord's reads land a frame off on ``Megamind.avi`` too, which is not looked for
 re-encoding keeps the frames before the cut, which its edit list discards: decord counts them and, past the
 frames shown, returns neighbours "recovered" in their place, so such files are read with PyAV too. decord
 gives HDR frames (HLG, PQ) as they are stored; PyAV's reader tone-maps them to SDR as players do
-(:mod:`~.tone_mapping`), so they are read with PyAV too, and so are files whose best video stream (the
-one decord reads) is cover art rather than the video players show (:mod:`~.streams`).
+(:mod:`~.tone_mapping`), so they are read with PyAV too, and so are files of several video streams (decord
+may read a still among them, :mod:`~.streams`), MPEG-TS files (decord skips their first group of
+pictures) and streams cut between keyframes (decord counts the frames the decoder drops).
 """
 
 from __future__ import annotations
@@ -26,17 +27,29 @@ import torch
 from torch import Tensor
 
 from ..errors import VideoReadError
-from .orientation import Display, display_of
-from .packets import CHECKED_FRAMES, demux, pts_decrease, pts_in_decode_order
+from .orientation import display_of
+from .packets import CHECKED_FRAMES, demux, never_shown, pts_decrease, pts_in_decode_order
 from .pyav_reader import PyAVVideo
 from .source import VideoInfo, VideoSource
-from .streams import decords_stream, shown_stream
+from .streams import shown_stream
 from .tone_mapping import is_hdr
 from .watchdog import beat
 
 
 def decord_unless_turned(path: str, threads: int | None) -> VideoSource:
-    """decord's reader, or PyAV's for a file decord gets wrong (0.6).
+    """decord's reader, or PyAV's for a file decord gets wrong (0.6, :func:`_decord_misreads`)."""
+    return PyAVVideo(path, threads) if _decord_misreads(path) else DecordVideo(path)
+
+
+def _decord_misreads(path: str) -> bool:
+    """Whether decord reads the file's frames wrongly, or other frames than players show.
+
+    A file of several video streams: decord's own FFmpeg (4.1) chooses among them by rules of its own,
+    which can pick a one-frame still or cover art (:mod:`~.streams`).
+
+    MPEG-TS: decord skips the first group of pictures of a transport stream, cut or not, and repeats the
+    last frame in its place (an H.264 or MPEG-2 TS of 48 frames in groups of 12 gives frames 11, 12, ...,
+    47, 47, ...), and its reads land as far off.
 
     A file not shown as stored: decord ignores the sample aspect ratio and mirrors (a left-right mirror
     comes out turned by a half turn instead), and gives frames of a quarter turn four channels of scrambled
@@ -51,47 +64,45 @@ def decord_unless_turned(path: str, threads: int | None) -> VideoSource:
 
     A cut file: packets its edit list discards come before the first frame shown, which is decoded anyway.
 
+    A stream cut between keyframes: the frames the decoder drops (:func:`~.packets.never_shown`), which
+    decord counts all the same, are packets before the first frame decoded.
+
     An HDR file: its first frame's transfer tag.
 
-    A stream cut between keyframes (an MPEG-TS recording that starts inside a group of pictures): its first
-    packets' frames lack their references and are dropped by the decoder, which decord counts all the same
-    (its scan of such a file repeats the last frame in their place), seen as packets before the first frame
-    decoded whose pts come before its.
-
-    A file whose shown video stream is not the one decord reads (:func:`~.streams.shown_stream`: decord
-    would read the cover art of a file whose best stream is that).
+    A file that PyAV cannot demux or decode is left to decord, which reports what it makes of it.
     """
     try:
         with av.open(path) as container:
             stream = shown_stream(container)
-            elsewhere = stream is not decords_stream(container)
+            if len(container.streams.video) > 1 or container.format.name == "mpegts":
+                return True
             stream.thread_count = 1
-            packets, timestamps, first, cut = demux(container), [], None, False
+            packets, timestamps, first = demux(container, stream), [], None
             for packet in packets:  # container.decode(stream), noting the pts of the frames' packets
-                cut = cut or bool(packet.is_discard)
-                if packet.size and not packet.is_discard:
+                if packet.is_discard:
+                    return True
+                if packet.size:
                     timestamps.append(packet.pts)
                 frames = packet.decode()
                 if frames:
                     first = frames[0]
                     break
-            display = display_of(first, stream, path) if first is not None else Display()
-            # frames before the first the decoder gives never show (a stream cut between keyframes)
-            dropped = first is not None and first.pts is not None and any(
-                pts is not None and pts < first.pts for pts in timestamps)
-            hdr = first is not None and is_hdr(first.color_trc)
+            if first is None:
+                return False
+            if not display_of(first, stream, path).is_plain or is_hdr(first.color_trc):
+                return True
+            if any(never_shown(pts, first.pts) for pts in timestamps):
+                return True
             later = (packet.pts for packet in packets if packet.size and not packet.is_discard)
-            misordered = display.is_plain and not hdr and first is not None and pts_in_decode_order(
-                stream.codec_context.has_b_frames, itertools.chain(timestamps, later))
-        if misordered:  # confirmed where the decoder's output reorders them (not where no B-frame was used)
-            with av.open(path) as container:
-                stream = shown_stream(container)
-                stream.thread_count = 1
-                misordered = pts_decrease(itertools.islice(container.decode(stream), CHECKED_FRAMES))
-    except (av.FFmpegError, UnicodeDecodeError):  # decord reports what it makes of the file
-        display, misordered, cut, hdr, elsewhere, dropped = Display(), False, False, False, False, False
-    decord_reads_right = display.is_plain and not (misordered or cut or hdr or elsewhere or dropped)
-    return DecordVideo(path) if decord_reads_right else PyAVVideo(path, threads)
+            if not pts_in_decode_order(stream.codec_context.has_b_frames, itertools.chain(timestamps, later)):
+                return False
+        # confirmed where the decoder's output reorders them (not where no B-frame was used)
+        with av.open(path) as container:
+            stream = shown_stream(container)
+            stream.thread_count = 1
+            return pts_decrease(itertools.islice(container.decode(stream), CHECKED_FRAMES))
+    except (av.FFmpegError, UnicodeDecodeError):
+        return False
 
 
 class DecordVideo(VideoSource):

@@ -13,15 +13,24 @@ from typing import Iterable, Iterator
 
 import av
 
-from .streams import shown_stream
 from .watchdog import beat
 
 
-def demux(container: av.container.InputContainer) -> Iterator[av.Packet]:
-    """The packets of the shown video stream, each one a sign of progress for the watchdog."""
-    for packet in container.demux(shown_stream(container)):
+def demux(container: av.container.InputContainer, stream: av.VideoStream) -> Iterator[av.Packet]:
+    """The packets of ``stream``, each one a sign of progress for the watchdog."""
+    for packet in container.demux(stream):
         beat()
         yield packet
+
+
+def never_shown(pts: int | None, first_shown: int | None) -> bool:
+    """Whether a packet's frame comes before ``first_shown``, the pts of the first frame the decoder gives.
+
+    A decoder gives frames in the order shown, so such a frame is one it dropped: a stream cut between
+    keyframes (an MPEG-TS recording that starts inside a group of pictures) begins with frames whose
+    references are missing.
+    """
+    return pts is not None and first_shown is not None and pts < first_shown
 
 
 CHECKED_FRAMES = 16  # frames decoded to see whether their pts come out in order

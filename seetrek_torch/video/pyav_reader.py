@@ -44,7 +44,7 @@ from torch import Tensor
 from ..errors import VideoReadError
 from .grey import grey_frames
 from .orientation import display_of
-from .packets import CHECKED_FRAMES, demux, pts_decrease, pts_in_decode_order
+from .packets import CHECKED_FRAMES, demux, never_shown, pts_decrease, pts_in_decode_order
 from .source import VideoInfo, VideoSource
 from .streams import shown_stream
 from .tone_mapping import content_peak_nits, tone_map_of
@@ -74,8 +74,9 @@ class PyAVVideo(VideoSource):
         # (Megamind.avi's packed B-frames: its packets' pts are not the frames' they label)
         self._pts_are_decode_order = False
         self._skipping_is_safe = True
+        self._stream_index: int | None = None  # of the stream players show, chosen on the first open
         with self._open() as container:
-            stream = shown_stream(container)
+            stream = self._stream(container)
             rate = stream.average_rate or stream.guessed_rate or stream.base_rate
             if not rate:
                 raise VideoReadError(f"{path}: the video stream has no frame rate")
@@ -109,16 +110,22 @@ class PyAVVideo(VideoSource):
             container = av.open(self._path)
         except (av.FFmpegError, UnicodeDecodeError) as error:
             raise VideoReadError(f"{self._path}: cannot be read as a video ({error})") from error
-        try:
-            stream = shown_stream(container)
-        except VideoReadError:
-            container.close()
-            raise
+        if self._stream_index is None:
+            try:
+                self._stream_index = shown_stream(container).index
+            except VideoReadError:
+                container.close()
+                raise
+        stream = self._stream(container)
         stream.thread_type = "AUTO"
         threads = 1 if one_thread else self._threads
         if threads is not None:
             stream.thread_count = threads
         return container
+
+    def _stream(self, container: av.container.InputContainer) -> av.VideoStream:
+        """The stream players show, in ``container`` (one of this file's)."""
+        return container.streams[self._stream_index]
 
     def _decode(self, container: av.container.InputContainer,
                 skippable: Callable[[av.Packet], bool] | None = None) -> Iterator[av.VideoFrame]:
@@ -127,12 +134,12 @@ class PyAVVideo(VideoSource):
         ``skippable(packet)``: whether the decoder may skip the packet's frame if no other frame
         references it (FFmpeg's ``skip_frame``, set packet by packet).
         """
-        stream = shown_stream(container)
+        stream = self._stream(container)
         try:
             if skippable is None:
                 frames = container.decode(stream)
             else:
-                frames = self._decode_packets(demux(container), stream.codec_context, skippable)
+                frames = self._decode_packets(demux(container, stream), stream.codec_context, skippable)
             for frame in frames:
                 beat()
                 yield frame
@@ -323,7 +330,7 @@ class PyAVVideo(VideoSource):
         found: dict[int, Tensor] = {}
         reformatter = VideoReformatter()
         with self._open(one_thread=concurrent) as container:
-            stream = shown_stream(container)
+            stream = self._stream(container)
             decoded, current = None, -1  # frame iterator and index of the frame it produced last
             for target in indices:
                 if target >= len(timestamps):
@@ -372,21 +379,20 @@ class PyAVVideo(VideoSource):
         stream whose decoder reorders frames (:func:`pts_in_decode_order`): then the timestamps are left
         unknown (None), which makes scans decode and count every frame, and reads decode from the start.
 
-        Packets whose pts come before ``first_shown``, the pts of the first frame the decoder gives, are
-        never shown: a stream cut inside a group of pictures (an MPEG-TS recording that starts between
-        keyframes) begins with frames whose references are missing, which FFmpeg drops.
+        Packets whose frames the decoder drops, those before ``first_shown`` (the pts of the first frame it
+        gives; :func:`~.packets.never_shown`), are left out.
         """
         with self._open() as container:
-            reorders = shown_stream(container).codec_context.has_b_frames
-            packets = [(packet.pts, bool(packet.is_keyframe)) for packet in demux(container)
+            stream = self._stream(container)
+            reorders = stream.codec_context.has_b_frames
+            packets = [(packet.pts, bool(packet.is_keyframe)) for packet in demux(container, stream)
                        if packet.size and not packet.is_discard]
         timestamps = [pts for pts, _ in packets]
         if pts_in_decode_order(reorders, timestamps) and self._output_pts_decrease():
             timestamps, self._pts_are_decode_order = [None] * len(packets), True
         elif None not in timestamps:
             packets.sort()  # decode order to presentation order
-            if first_shown is not None:
-                packets = [packet for packet in packets if packet[0] >= first_shown]
+            packets = [packet for packet in packets if not never_shown(packet[0], first_shown)]
             timestamps = [pts for pts, _ in packets]
         self._timestamps = timestamps
         self._keyframes = [is_key for _, is_key in packets]
