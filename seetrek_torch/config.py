@@ -66,9 +66,10 @@ class SeeTrekConfig:
         decoder_threads: FFmpeg threads decoding a file with PyAV; None lets FFmpeg choose. 1 by
             default: the analysis keeps every core busy anyway, and one decoder thread spends a quarter
             less CPU time than FFmpeg's frame threads (2-minute walk: 1.6 s less wall time).
-        chunk_size: sampled frames decoded and processed together, at most: frames larger than full HD come
-            in chunks of fewer, whose RGB stays within 4 full-HD frames (at 3840x2160 one frame a chunk), which
-            bounds the analysis's memory (3840x2160: 1.6 GB peak with 8 a chunk, 1.1-1.15 GB with 1 or 2).
+        chunk_size: sampled frames decoded and processed together, at most: a chunk's RGB stays within 4
+            full-HD frames' (~25 MB), so at the default of 8, frames of more than about a megapixel come in
+            fewer (1920x1080: 4, 3840x2160: 1), which bounds the analysis's memory (3840x2160: 1.6 GB peak
+            in chunks of 8, 1.1 GB in chunks of 1).
         preset: name or path of a preset in ``transforms/`` (prompt sentences and image options).
         show_progress: draw a progress bar over frames.
         objects: beyond the paper: place the detected objects in 3D and merge them into instances

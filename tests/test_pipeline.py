@@ -99,6 +99,7 @@ def test_detection_stride_detects_every_nth_sampled_frame_and_picks_among_them(s
 def test_frames_larger_than_the_chunk_budget_come_in_smaller_chunks(sample_result, monkeypatch):
     """A chunk's RGB stays within CHUNK_BYTES (here 3 of the sample's frames, as 4 full-HD frames bound
     chunks of 3840x2160 video to one frame): the chunks of 8 asked for come as 3, with the same analysis."""
+    assert [analysis.frames_per_chunk(8, *size) for size in ((2160, 3840), (1080, 1920), (720, 1280))] == [1, 4, 8]
     full = sample_result.analysis
     height, width = full.size
     monkeypatch.setattr(analysis, "CHUNK_BYTES", 3 * 3 * height * width + 1)

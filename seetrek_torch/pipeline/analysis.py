@@ -28,7 +28,7 @@ from .results import VideoAnalysis
 
 __all__ = ["CameraTracker", "track_camera", "analyze_source"]
 
-_TRIM_EVERY = 8  # chunks between heap trims: bounds the free holes at ~40 MB, costs < 1% of the time
+_TRIM_EVERY = 64  # sampled frames between heap trims: bounds the free holes at ~40 MB (640x480), < 1% of the time
 # RGB bytes of a chunk at most: 4 full-HD frames. Up to ~8 chunks are in flight (decoded ahead, described,
 # waiting for a detector), so at 3840x2160 chunks of 8 frames held ~1.0 GB above the models' own memory.
 CHUNK_BYTES = 4 * 1920 * 1080 * 3
@@ -159,7 +159,7 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
     detection_counts: list[int] = []
     frame_boxes: list[tuple] = []  # (sampled position, xyxy, scores, names) of each frame with boxes
     detected: list[bool] = []
-    sampled = 0
+    sampled = trimmed = 0  # sampled frames, and those at the last heap trim
     tracking = poses is None or config.objects
     timer = {"odometry": 0.0, "features": 0.0, "detector": 0.0, "wait_detector": 0.0, "wait_reader": 0.0}
 
@@ -212,8 +212,9 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
                 tracker.track(found)
             timer["odometry"] += time.perf_counter() - began
             indices.append(chunk_indices)
-            if len(indices) % _TRIM_EVERY == 0:
+            if sampled - trimmed >= _TRIM_EVERY:
                 release_free_memory()
+                trimmed = sampled
             # at most one chunk per detector thread, plus one, waits: that bounds the frames held in memory
             while len(detections) > workers + 1 or (detections and _ready(detections[0])):
                 collect(detections.popleft())
