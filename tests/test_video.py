@@ -180,6 +180,13 @@ def test_files_without_frames(tmp_path):
         open_video(audio)
 
 
+def decoded_frames(path, stream: int = 0) -> torch.Tensor:
+    """uint8 ``(T, 3, H, W)``: every frame FFmpeg gives of the ``stream``-th video stream, through its packed RGB."""
+    with av.open(str(path)) as container:
+        shown = np.stack([frame.to_ndarray(format="rgb24") for frame in container.decode(video=stream)])
+    return torch.from_numpy(shown).permute(0, 3, 1, 2)
+
+
 def still_picture_stream(container, disposition: int = 0):
     """A one-frame MJPEG video stream added to ``container``, and the packets of its picture."""
     stream = container.add_stream("mjpeg", rate=1)
@@ -219,6 +226,29 @@ def test_a_still_track_ahead_of_the_video_is_passed_over(clip, reader, suffix, t
         assert torch.equal(source.read([9, 30]), plain.read([9, 30]))
 
 
+@pytest.mark.parametrize("reader", READERS)
+def test_of_two_videos_the_default_one_is_read_however_few_its_packets(frames, reader, tmp_path):
+    """Two angles in Matroska: 160 frames at 120 fps, and the one flagged default, 10 frames at 1 fps, of
+    which the first second of the file (the first 121 packets) holds one. FFmpeg's best is read, as players do."""
+    path = tmp_path / "two_angles.mkv"
+    with av.open(str(path), "w") as container:
+        fast, slow = container.add_stream("libx264", rate=120), container.add_stream("libx264", rate=1)
+        for stream, (height, width) in ((fast, (HEIGHT, WIDTH)), (slow, (48, 64))):
+            stream.height, stream.width, stream.pix_fmt = height, width, "yuv420p"
+            stream.options = {"bf": "0"}  # decode timestamps from 0: packets interleave by the time shown
+        fast.disposition, slow.disposition = 0, av.stream.Disposition.default
+        small = torch.nn.functional.interpolate(frames[::4].float(), size=(48, 64)).round().byte()
+        for stream, clip_frames in ((fast, frames.repeat(4, 1, 1, 1)), (slow, small)):
+            for image in clip_frames.permute(0, 2, 3, 1).numpy():
+                container.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="rgb24")))
+            container.mux(stream.encode(None))
+    with av.open(str(path)) as written:
+        assert written.streams.best("video").index == 1
+    with open_video(path, reader=reader) as source:
+        assert (source.info.num_frames, source.info.size) == (10, (48, 64))
+        assert torch.equal(source.read([3]), decoded_frames(path, stream=1)[[3]])
+
+
 def test_a_song_with_cover_art_is_not_a_video(tmp_path):
     """An mp3 whose only picture is its cover art (ID3's APIC, a video stream to FFmpeg): no reader takes
     the picture for a one-frame video."""
@@ -239,11 +269,6 @@ def test_a_song_with_cover_art_is_not_a_video(tmp_path):
         assert str(path) in str(caught.value)
 
 
-def decoded_frames(path) -> torch.Tensor:
-    """uint8 ``(T, 3, H, W)``: every frame FFmpeg gives, through its packed RGB."""
-    with av.open(str(path)) as container:
-        shown = np.stack([frame.to_ndarray(format="rgb24") for frame in container.decode(video=0)])
-    return torch.from_numpy(shown).permute(0, 3, 1, 2)
 
 
 @pytest.mark.parametrize("reader", READERS)

@@ -31,7 +31,7 @@ from .orientation import display_of
 from .packets import CHECKED_FRAMES, demux, never_shown, pts_decrease, pts_in_decode_order
 from .pyav_reader import PyAVVideo
 from .source import VideoInfo, VideoSource
-from .streams import shown_stream
+from .streams import shown_stream, video_streams
 from .tone_mapping import is_hdr
 from .watchdog import beat
 
@@ -44,8 +44,8 @@ def decord_unless_turned(path: str, threads: int | None) -> VideoSource:
 def _decord_misreads(path: str) -> bool:
     """Whether decord reads the file's frames wrongly, or other frames than players show.
 
-    A file of several video streams: decord's own FFmpeg (4.1) chooses among them by rules of its own,
-    which can pick a one-frame still or cover art (:mod:`~.streams`).
+    A file of several video streams besides cover art: decord's own FFmpeg (4.1) chooses among them by
+    rules of its own, which can pick a one-frame still (:mod:`~.streams`).
 
     MPEG-TS: decord skips the first group of pictures of a transport stream, cut or not, and repeats the
     last frame in its place (an H.264 or MPEG-2 TS of 48 frames in groups of 12 gives frames 11, 12, ...,
@@ -73,9 +73,9 @@ def _decord_misreads(path: str) -> bool:
     """
     try:
         with av.open(path) as container:
-            stream = shown_stream(container)
-            if len(container.streams.video) > 1 or container.format.name == "mpegts":
+            if container.format.name == "mpegts" or len(video_streams(container)) > 1:
                 return True
+            stream = shown_stream(container)  # the only one; cover art alone raises
             stream.thread_count = 1
             packets, timestamps, first = demux(container, stream), [], None
             for packet in packets:  # container.decode(stream), noting the pts of the frames' packets
