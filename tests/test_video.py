@@ -313,7 +313,7 @@ def test_a_stream_cut_between_keyframes_counts_and_reads_the_frames_shown(frames
 def test_av1_falls_back_to_pyav(frames, tmp_path):
     path = tmp_path / "clip_av1.mkv"
     write_video(frames, path, codec="libsvtav1", crf=20)
-    with pytest.raises(VideoReadError, match="decord"):  # decord 0.6 bundles no AV1 decoder
+    with pytest.raises(VideoReadError, match="by decord .*reader='auto'"):  # decord 0.6 bundles no AV1 decoder
         open_video(path, reader="decord")
     with open_video(path) as source:
         indices, decoded = scan(source, 4)

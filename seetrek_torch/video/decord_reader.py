@@ -131,7 +131,8 @@ class DecordVideo(VideoSource):
             try:
                 self._reader = self._library.VideoReader(self._path, ctx=self._library.cpu(0))
             except (RuntimeError, self._library.DECORDError) as error:
-                raise VideoReadError(f"{self._path}: cannot be read by decord ({_first_line(error)})") from error
+                raise VideoReadError(f"{self._path}: cannot be read by decord ({_first_line(error)}); "
+                                     f"reader='auto' reads files with PyAV") from error
         return self._reader
 
     def _scan(self, interval: int, grey_size: tuple[int, int] | None) -> Iterator[tuple[int, Tensor, None]]:
