@@ -20,7 +20,7 @@ from seetrek_torch.video.decord_reader import decord_unless_turned
 from seetrek_torch.video.grey import grey_frames
 from seetrek_torch.video import pyav_reader
 from seetrek_torch.video.pyav_reader import PyAVVideo
-from seetrek_torch.video.tone_mapping import ToneMap, content_peak_nits, tone_map_of
+from seetrek_torch.video.tone_mapping import HDR_TRANSFER_CODES, ToneMap, content_peak_nits, tone_map_of
 
 REFERENCE_WHITE_NITS = 203.0
 BT709_TO_BT2020 = np.array([[0.6274, 0.3293, 0.0433], [0.0691, 0.9195, 0.0114], [0.0164, 0.0880, 0.8956]])  # BT.2087
@@ -135,7 +135,7 @@ def grey_nits(signal: np.ndarray, transfer: str) -> np.ndarray:
 @pytest.mark.parametrize("transfer,peak_nits", [("hlg", None), ("pq", None), ("pq", 4000.0)])
 def test_the_tone_curve_rises_over_every_signal_and_whitens_near_the_peak(transfer, peak_nits):
     # a curve that ignores the peak (an exponential roll-off) turned everything above ~315 nits white
-    tone_map = tone_map_of({"hlg": 18, "pq": 16}[transfer], 9, "ramp.mp4", peak_nits)
+    tone_map = tone_map_of(HDR_TRANSFER_CODES[transfer], 9, "ramp.mp4", peak_nits)
     signal = np.arange(0, 65536, 16, dtype=np.uint16)
     grey = tone_map(np.broadcast_to(signal, (3, 1, signal.size)).copy())[0, 0].numpy()
     assert (np.diff(grey.astype(int)) >= 0).all() and grey[0] == 0

@@ -33,8 +33,8 @@ import torch
 from av.sidedata.sidedata import Type as SideDataType
 from torch import Tensor
 
-__all__ = ["ToneMap", "is_hdr", "tone_map_of", "content_peak_nits", "KNEE", "REFERENCE_WHITE_NITS",
-           "PQ_DEFAULT_PEAK_NITS"]
+__all__ = ["ToneMap", "is_hdr", "tone_map_of", "content_peak_nits", "HDR_TRANSFER_CODES", "KNEE",
+           "REFERENCE_WHITE_NITS", "PQ_DEFAULT_PEAK_NITS"]
 
 REFERENCE_WHITE_NITS = 203.0  # BT.2408: HDR reference (graphics) white, shown as SDR white
 HLG_PEAK_NITS = 1000.0  # BT.2100: the nominal peak of the HLG display whose OOTF the map follows
@@ -44,7 +44,8 @@ KNEE = 0.8  # display light (SDR white = 1) above which highlights are compresse
 PQ_DEFAULT_PEAK_NITS = 1000.0  # PQ streams that state no light level: BT.2408's common mastering peak
 
 # FFmpeg's codes (AVColorTransferCharacteristic, AVColorPrimaries)
-_TRANSFERS = {16: "pq", 18: "hlg"}
+HDR_TRANSFER_CODES = {"pq": 16, "hlg": 18}
+_TRANSFERS = {code: name for name, code in HDR_TRANSFER_CODES.items()}
 _BT709, _UNSPECIFIED, _BT2020, _P3_D65 = 1, 2, 9, 12
 # CIE xy chromaticities of the red, green and blue primaries; all three with the D65 white point
 _PRIMARIES = {
