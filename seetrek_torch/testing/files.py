@@ -14,7 +14,6 @@ from kornia.geometry.conversions import quaternion_to_rotation_matrix, rotation_
 from torch import Tensor
 
 from ..errors import InputError
-from ..video.tone_mapping import HDR_TRANSFER_CODES
 from .arguments import describe
 
 __all__ = ["write_video", "write_hdr_video", "write_tum_trajectory", "read_tum_trajectory"]
@@ -98,7 +97,9 @@ def _open_stream(container, height: int, width: int, fps: float, codec: str, crf
     return stream
 
 
-_BT2020, _UNSPECIFIED = 9, 2  # FFmpeg's codes of BT.2020's primaries and (non-constant luminance) matrix
+# FFmpeg's transfer codes of the HDR transfers, and BT.2020's codes of primaries and (non-constant luminance) matrix
+_HDR_TRANSFERS = {"pq": 16, "hlg": 18}
+_BT2020, _UNSPECIFIED = 9, 2  # FFmpeg's codes of colour primaries and matrices
 _BT2020_RED, _BT2020_BLUE = 0.2627, 0.0593  # BT.2020's luma coefficients
 
 
@@ -124,8 +125,8 @@ def write_hdr_video(signal: Tensor, path: str | os.PathLike, transfer: str, fps:
         display_matrix: the 9 integers of an mp4's display matrix (FFmpeg's layout), as a phone held upright
             or turned writes it; None: shown as stored.
     """
-    if transfer not in HDR_TRANSFER_CODES:
-        raise InputError(f"write_hdr_video: transfer must be one of {sorted(HDR_TRANSFER_CODES)}, got {transfer!r}")
+    if transfer not in _HDR_TRANSFERS:
+        raise InputError(f"write_hdr_video: transfer must be one of {sorted(_HDR_TRANSFERS)}, got {transfer!r}")
     if not (isinstance(signal, Tensor) and signal.is_floating_point() and signal.ndim == 4 and signal.shape[1] == 3
             and signal.shape[0] >= 1 and signal.shape[2] % 2 == 0 and signal.shape[3] % 2 == 0):
         raise InputError(f"write_hdr_video: signal must be float (T, 3, H, W) with even H and W, "
@@ -149,7 +150,7 @@ def write_hdr_video(signal: Tensor, path: str | os.PathLike, transfer: str, fps:
         if display_matrix is not None:
             stream.set_display_matrix(tuple(display_matrix))
         context = stream.codec_context
-        context.color_trc, context.color_primaries = HDR_TRANSFER_CODES[transfer], _BT2020
+        context.color_trc, context.color_primaries = _HDR_TRANSFERS[transfer], _BT2020
         context.colorspace = _BT2020 if matrix_tagged else _UNSPECIFIED
         context.color_range = 1  # limited ("tv")
         for index in range(signal.shape[0]):
