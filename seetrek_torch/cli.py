@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
 import sys
 from pathlib import Path
 from typing import Optional, Sequence
@@ -44,6 +46,18 @@ def write_outputs(result, out_dir: Path) -> None:
     (out_dir / "prompt.txt").write_text(result.prompt + "\n", encoding="utf-8")
     (out_dir / "analysis.json").write_text(json.dumps(result.analysis.to_dict()), encoding="utf-8")
     write_png(contact_sheet(result.images()), out_dir / "contact_sheet.png")
+
+
+def _output_name(video: str) -> str:
+    """The folder of a video's outputs: a file's stem; an image sequence's folder with its parent, ScanNet's
+    ``scene0000_00/color`` as ``scene0000_00_color`` (a pattern's glob characters and image suffix left out)."""
+    from .video.frame_folder import is_frame_sequence
+
+    path = Path(os.path.normpath(video))
+    if not is_frame_sequence(video):
+        return path.stem
+    last = path.name if path.is_dir() else path.stem
+    return re.sub(r"[*?\[\]]", "", f"{path.parent.name}_{last}" if path.parent.name else last).strip("_-. ")
 
 
 def _intrinsics(value: Optional[str]):
@@ -89,7 +103,8 @@ def _run(argv: Sequence[str]) -> int:
         prog="seetrek", description="See&Trek spatial prompts from videos.",
         epilog="other commands: 'seetrek batch MANIFEST --out DIR' analyses a dataset into one record per video; "
                "'seetrek build-detector' exports the default detector to ONNX once. Each takes --help.")
-    parser.add_argument("videos", nargs="+", metavar="VIDEO")
+    parser.add_argument("videos", nargs="+", metavar="VIDEO",
+                        help="a video file, a folder of frame images (ScanNet's color/) or a quoted glob pattern of them")
     parser.add_argument("--out", required=True, type=Path, help="output directory (one folder per video)")
     _add_settings(parser)
     parser.add_argument("--question", default=None, help="question appended to the prompt")
@@ -109,7 +124,7 @@ def _run(argv: Sequence[str]) -> int:
         return 2
     failures = 0
     for video in args.videos:
-        out_dir = args.out / Path(video).stem
+        out_dir = args.out / _output_name(video)
         try:
             write_outputs(model(video, question=args.question, poses=args.poses), out_dir)
         except SeeTrekError as exc:

@@ -27,6 +27,24 @@ def test_cli_writes_outputs_and_reports_bad_files(built_detector, walk_video, co
     assert analysis["frame_indices"][:3] == [0, 8, 16] and all(analysis["detected"])  # the fast profile's interval
 
 
+def test_cli_reads_folders_of_frames_each_into_a_folder_of_its_own(built_detector, walk_video, tmp_path):
+    from PIL import Image
+
+    from seetrek_torch.video import open_video
+
+    with open_video(walk_video) as source:
+        frames = source.read(list(range(0, 48)))
+    scenes = [tmp_path / scene / "color" for scene in ("scene0000_00", "scene0001_00")]  # ScanNet's layout
+    for color, part in zip(scenes, (frames[:24], frames[24:])):
+        color.mkdir(parents=True)
+        for index, frame in enumerate(part):
+            Image.fromarray(frame.permute(1, 2, 0).numpy()).save(color / f"{index}.jpg")
+    out = tmp_path / "out"
+    assert main([*map(str, scenes), "--out", str(out), "--keyframes", "3", "--profile", "fast"]) == 0
+    for name in ("scene0000_00_color", "scene0001_00_color"):  # not both "color"
+        assert len(list((out / name).glob("keyframe_*.png"))) == 3
+
+
 def test_cli_options_given_override_the_profile_and_the_others_keep_it():
     parser = argparse.ArgumentParser()
     _add_settings(parser)

@@ -160,6 +160,37 @@ def test_tensor_video_and_k_larger_than_frames(built_detector, walk_video):
     assert r.keyframes.shape[0] == len(analysis)
 
 
+def test_a_folder_of_frames_is_analysed_as_its_frames_and_cached_by_them(built_detector, walk_video, tmp_path):
+    from PIL import Image
+
+    from seetrek_torch.pipeline.cache import AnalysisCache, content_hash, encode_cached
+    from seetrek_torch.video import open_video
+
+    with open_video(walk_video) as source:
+        frames = source.read(list(range(source.info.num_frames)))
+    color = tmp_path / "scene0000_00" / "color"  # ScanNet's layout: color/0.png, color/1.png, ...
+    color.mkdir(parents=True)
+    for index, frame in enumerate(frames):
+        Image.fromarray(frame.permute(1, 2, 0).numpy()).save(color / f"{index}.png")
+    seetrek = SeeTrek(interval=4)
+    from_tensor, from_folder = seetrek.analyze(frames), seetrek.analyze(color)
+    assert from_folder.frame_indices.tolist() == from_tensor.frame_indices.tolist()
+    assert from_folder.class_sets == from_tensor.class_sets
+    assert torch.equal(from_folder.positions, from_tensor.positions)
+    assert torch.equal(from_folder.rotations, from_tensor.rotations)
+    assert (from_folder.size, from_folder.fps, from_folder.num_frames) == ((240, 320), 30.0, frames.shape[0])
+
+    cache = AnalysisCache(tmp_path / "cache")
+    first = encode_cached(seetrek, color, "Where is the sofa?", cache=cache)
+    again = encode_cached(seetrek, color, "Where is the sofa?", cache=cache)
+    assert (cache.misses, cache.hits) == (1, 1)
+    assert torch.equal(first.keyframes, again.keyframes)
+    before = content_hash(color)
+    (color / "0.png").rename(color / "tmp.png")
+    (color / "1.png").rename(color / "0.png")
+    (color / "tmp.png").rename(color / "1.png")
+    assert content_hash(color) != before  # two frames swapped: another video
+
 def test_bad_inputs_raise_clear_errors(built_detector, tmp_path, corrupt_video):
     seetrek = SeeTrek()
     with pytest.raises(VideoReadError, match="missing.mp4"):

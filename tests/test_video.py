@@ -148,7 +148,7 @@ def test_bad_paths(tmp_path):
     noise = tmp_path / "noise.mp4"
     noise.write_bytes(torch.randint(0, 256, (20000,), generator=torch.Generator().manual_seed(0),
                                     dtype=torch.uint8).numpy().tobytes())
-    cases = [(tmp_path / "missing.mp4", "no such file"), (tmp_path, "directory"), (empty, "empty"),
+    cases = [(tmp_path / "missing.mp4", "no such file"), (tmp_path, "without images.*2 video file"), (empty, "empty"),
              (noise, "cannot be read")]
     for path, message in cases:
         for reader in READERS:

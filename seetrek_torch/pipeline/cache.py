@@ -16,6 +16,7 @@ import torch
 from ..config import SeeTrekConfig
 from ..errors import InputError, SeeTrekError
 from ..runtime.files import write_atomically
+from ..video.frame_folder import is_frame_sequence, sequence_files
 from .results import ANALYSIS_VERSION, SeeTrekResult, VideoAnalysis
 
 __all__ = ["AnalysisCache", "content_hash", "encode_cached", "json_value", "CACHE_VERSION"]
@@ -26,20 +27,24 @@ _CHUNK = 1 << 20
 
 
 @lru_cache(maxsize=256)
-def _file_hash(path: str, size: int, mtime_ns: int) -> str:
-    # size and mtime are part of the memo key only, so a rewritten file is hashed again
+def _files_hash(paths: tuple[str, ...], stats: tuple[tuple[int, int], ...]) -> str:
+    # (size, mtime) of each file are part of the memo key only, so a rewritten file is hashed again
     digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        while chunk := handle.read(_CHUNK):
-            digest.update(chunk)
+    for path in paths:
+        if len(paths) > 1:  # the frames of an image sequence: renaming or reordering them changes the video
+            digest.update(f"{os.path.basename(path)}\0".encode())
+        with open(path, "rb") as handle:
+            while chunk := handle.read(_CHUNK):
+                digest.update(chunk)
     return digest.hexdigest()
 
 
 def content_hash(video: Union[str, os.PathLike, torch.Tensor]) -> str:
-    """sha256 hex digest of a video file's bytes (streamed), or of a frame tensor's shape, dtype and values.
+    """sha256 hex digest of a video file's bytes (streamed), of an image sequence's names and bytes in frame
+    order, or of a frame tensor's shape, dtype and values.
 
-    A file's digest is remembered per (path, size, modification time), so the ~17 questions that
-    VSI-Bench asks about one video read it once.
+    A file's digest is remembered per (path, size, modification time), an image sequence's per the same of
+    each image, so the ~17 questions that VSI-Bench asks about one video read it once.
     """
     if isinstance(video, torch.Tensor):
         digest = hashlib.sha256(f"{tuple(video.shape)} {video.dtype}".encode())
@@ -48,8 +53,9 @@ def content_hash(video: Union[str, os.PathLike, torch.Tensor]) -> str:
     if not isinstance(video, (str, os.PathLike)):
         raise InputError(f"content_hash: expected a path or a tensor, got {type(video).__name__}")
     path = os.path.abspath(os.fspath(video))
-    stat = os.stat(path)
-    return _file_hash(path, stat.st_size, stat.st_mtime_ns)
+    paths = sequence_files(path)[0] if is_frame_sequence(path) else [path]
+    stats = [os.stat(file) for file in paths]
+    return _files_hash(tuple(paths), tuple((stat.st_size, stat.st_mtime_ns) for stat in stats))
 
 
 def json_value(value: Any) -> Any:

@@ -1,11 +1,12 @@
-"""Opening a video: a file through PyAV or decord, or a frame tensor, as a :class:`~.source.VideoSource`.
+"""Opening a video: a file through PyAV or decord, an image sequence, or a frame tensor, as a :class:`~.source.VideoSource`.
 
 ``reader="auto"`` scans and reads with PyAV (:mod:`.pyav_reader`): the faster streaming scan of
 ``examples/data/room.mp4`` (600 frames at 640x480, every 4th frame, 2 cores: PyAV with threaded decoding
 0.85 s, decord 1.12 s), and reads by index whose groups of pictures decode in parallel: the 8 keyframes
 of a 2-minute 640x480 walk in ~0.8 s against ~1.3 s with decord, pixel for pixel the same frames.
 ``reader="decord"`` (the reader of MLLM tooling, :mod:`.decord_reader`) reads with PyAV the files decord
-gets wrong. Tensors are taken as shown.
+gets wrong. Image sequences (a folder of frames, or a glob pattern) are read with Pillow
+(:mod:`.frame_folder`) whatever the reader; tensors are taken as shown.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from torch import Tensor
 
 from ..errors import InputError, VideoReadError
 from .decord_reader import decord_unless_turned
+from .frame_folder import FrameFolderVideo, is_frame_sequence
 from .pyav_reader import PyAVVideo
 from .source import VideoSource
 from .tensor_reader import TensorVideo
@@ -29,20 +31,22 @@ READERS = ("auto", "decord", "pyav")
 
 def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: float = 30.0,
                decoder_threads: int | None = None) -> VideoSource:
-    """Open a video file or wrap a frame tensor.
+    """Open a video file, an image sequence, or wrap a frame tensor.
 
     Args:
-        video: a path, or a uint8 ``(T, 3, H, W)`` RGB tensor.
+        video: a path; a folder of images, one per frame, or a glob pattern naming them
+            (:mod:`.frame_folder`: ScanNet's ``color/``, TUM's ``rgb/``); or a uint8 ``(T, 3, H, W)`` RGB tensor.
         reader: ``"auto"`` or ``"pyav"`` (PyAV scans and reads), or ``"decord"`` (which trusts the
             container's frame count until a scan has measured it; PyAV reads files whose frames are not
             shown as stored, which decord turns wrongly, and streams with B-frames whose pts are their decode
-            timestamps, whose frames decord reads by index wrongly); ignored for a tensor.
-        fps: frame rate of a tensor (files carry their own).
-        decoder_threads: FFmpeg threads of PyAV's decoder; None lets FFmpeg choose (one per core).
+            timestamps, whose frames decord reads by index wrongly); ignored for a tensor and images.
+        fps: frame rate of a tensor, and of images whose names carry no seconds (files carry their own).
+        decoder_threads: FFmpeg threads of PyAV's decoder, or threads decoding images; None: one per core.
 
     Raises:
         InputError: a tensor of the wrong dtype or shape, or an unknown reader.
-        VideoReadError: a file that is missing, empty, a directory, unreadable, or holds no frames.
+        VideoReadError: a file that is missing, empty, unreadable, or holds no frames; a folder or pattern
+            without images, or whose images are unreadable or of different sizes.
     """
     if reader not in READERS:
         raise InputError(f"open_video: reader must be one of {READERS}, got {reader!r}")
@@ -53,10 +57,10 @@ def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: flo
     if not isinstance(video, (str, os.PathLike)):
         raise InputError(f"open_video: expected a path or a uint8 (T, 3, H, W) tensor, got {type(video).__name__}")
     path = os.fspath(video)
+    if is_frame_sequence(path):
+        return first_item(watched(lambda: iter((FrameFolderVideo(path, fps, decoder_threads),)), path))
     if not os.path.exists(path):
         raise VideoReadError(f"{path}: no such file")
-    if os.path.isdir(path):
-        raise VideoReadError(f"{path}: is a directory, not a video file")
     if os.path.getsize(path) == 0:
         raise VideoReadError(f"{path}: the file is empty (0 bytes)")
     if reader == "decord":
