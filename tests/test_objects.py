@@ -196,6 +196,44 @@ def test_known_poses_replace_the_odometry_in_metres(built_detector, walk_video, 
                                                                                result.keyframe_indices)])
 
 
+def test_frames_exported_as_images_find_their_poses(built_detector, walk_video, walk_poses, tmp_path):
+    """ScanNet exported every 3rd frame (color/3.png goes with pose/3.txt), and TUM RGB-D's rgb/ named by the
+    second each frame was taken, on the clock of its groundtruth.txt."""
+    from PIL import Image
+
+    from seetrek_torch.video import open_video
+
+    _, matrices, _ = walk_poses
+    rotations, centers = matrices[:, :3, :3], matrices[:, :3, 3]
+    with open_video(walk_video) as source:
+        frames = source.read(list(range(90)))
+    kept = list(range(0, 90, 3))
+    color, pose, rgb = (tmp_path / name for name in ("color", "pose", "rgb"))
+    for folder in (color, pose, rgb):
+        folder.mkdir()
+    clock = 1305031102.175304
+    for frame in kept:
+        image = Image.fromarray(frames[frame].permute(1, 2, 0).numpy())
+        image.save(color / f"{frame}.png")
+        image.save(rgb / f"{clock + frame / 30:.6f}.png")
+        (pose / f"{frame}.txt").write_text("\n".join(" ".join(f"{v:.9f}" for v in row) for row in matrices[frame].tolist()))
+    ground_truth = tmp_path / "groundtruth.txt"  # at 100 Hz, as TUM's motion capture
+    stamps = torch.arange(0, 300, dtype=torch.float64) / 100
+    along = (stamps * 30).round().long().clamp(max=89)
+    write_tum_trajectory(ground_truth, clock + stamps, rotations[along], centers[along])
+    with open_video(color) as source:
+        assert source.info.fps == pytest.approx(10.0) and source.frame_numbers([0, 1, 29]).tolist() == [0, 3, 87]
+        assert source.frame_times([1]).tolist() == pytest.approx([0.1])
+    seetrek = SeeTrek(interval=2)
+    for video, poses in ((color, pose), (rgb, ground_truth)):
+        analysis = seetrek.analyze(video, poses=poses)
+        numbers = torch.tensor(kept)[analysis.frame_indices]
+        truth = torch.linalg.inv(matrices[0]) @ matrices[numbers]
+        assert analysis.units == "metres"
+        assert torch.allclose(analysis.positions.double(), truth[:, :3, 3], atol=1e-4)
+        assert torch.allclose(analysis.rotations.double(), truth[:, :3, :3], atol=1e-4)
+
+
 def test_objects_with_known_poses_come_out_in_metres(sample_objects, tmp_path):
     """The odometry's objects carried onto given poses: here the odometry's own path scaled to metres."""
     seetrek, analysis = sample_objects

@@ -1,9 +1,10 @@
 """Camera poses given with a video (ScanNet, ARKitScenes, TUM-style scans record them): read and checked.
 
 Three forms, camera-to-world 4x4 in metres: a TUM trajectory file (``timestamp tx ty tz qx qy qz qw`` per
-line, timestamps in seconds from the video's first frame, matched to the times the frames are shown at), a
-``(T, 4, 4)`` tensor with one pose per source frame, or a folder of per-frame 4x4 text files named by frame
-number (ScanNet's ``pose/0.txt``, ``pose/1.txt``, ...). A pose that is not finite or not rigid (ScanNet writes
+line, timestamps in seconds on the video's clock, matched to the times the frames are shown at: from its first
+frame, or the seconds its images are named by, TUM RGB-D's own ``groundtruth.txt``), a ``(T, 4, 4)`` tensor
+with one pose per source frame, or a folder of per-frame 4x4 text files named by frame number (ScanNet's
+``pose/0.txt``, ``pose/1.txt``, ...; 7-Scenes' ``frame-000000.pose.txt``: the last number in the name). A pose that is not finite or not rigid (ScanNet writes
 ``-inf`` where its tracking failed) leaves its frame without a pose, with a warning; the poses come out
 relative to the first frame that has one, the world of :class:`~seetrek_torch.pipeline.results.VideoAnalysis`.
 """
@@ -11,6 +12,7 @@ relative to the first frame that has one, the world of :class:`~seetrek_torch.pi
 from __future__ import annotations
 
 import os
+import re
 import warnings
 from pathlib import Path
 from typing import Union
@@ -24,18 +26,22 @@ __all__ = ["sampled_poses", "PosesInput"]
 
 PosesInput = Union[str, os.PathLike, torch.Tensor]
 _RIGID_TOLERANCE = 1e-3
+_NUMBER = re.compile(r"\d+")
 
 
-def sampled_poses(poses: PosesInput, frame_indices: torch.Tensor, times: torch.Tensor, fps: float, num_frames: int
-                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def sampled_poses(poses: PosesInput, frame_indices: torch.Tensor, times: torch.Tensor, fps: float, num_frames: int,
+                  frame_numbers: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The given poses of the sampled frames, relative to the first of them that has one.
 
     Args:
         poses: a TUM file, a (T, 4, 4) tensor per source frame, or a folder of per-frame 4x4 text files.
         frame_indices: (M,) long source frame numbers of the sampled frames.
-        times: (M,) float64 seconds at which they are shown (a TUM file's timestamps are matched to these,
-            within half a frame at ``fps``).
+        times: (M,) float64 seconds at which they are shown, on the poses' clock (a TUM file's timestamps are
+            matched to these, within half a frame at ``fps``).
         fps, num_frames: of the source (its mean frame rate).
+        frame_numbers: (M,) long numbers the frames' pose files go by (images named by frame number: ScanNet's
+            ``color/20.jpg`` is ``pose/20.txt``, see :meth:`~seetrek_torch.video.VideoSource.frame_numbers`);
+            None: ``frame_indices``.
 
     Returns:
         rotations (M, 3, 3) float32 camera-to-world, centres (M, 3) float32 in metres, and known (M,) bool.
@@ -45,7 +51,8 @@ def sampled_poses(poses: PosesInput, frame_indices: torch.Tensor, times: torch.T
         InputError: a missing or unreadable input, timestamps that miss the sampled frames, a tensor of the
             wrong shape, or no usable pose at all.
     """
-    matrices = _matrices(poses, frame_indices, times, fps, num_frames)
+    numbers = frame_indices if frame_numbers is None else frame_numbers
+    matrices = _matrices(poses, frame_indices, numbers, times, fps, num_frames)
     known = _rigid(matrices)
     name = _name(poses)
     if not bool(known.any()):
@@ -64,8 +71,8 @@ def _name(poses: PosesInput) -> str:
     return "tensor" if isinstance(poses, torch.Tensor) else os.fspath(poses)
 
 
-def _matrices(poses: PosesInput, frame_indices: torch.Tensor, times: torch.Tensor, fps: float,
-              num_frames: int) -> torch.Tensor:
+def _matrices(poses: PosesInput, frame_indices: torch.Tensor, frame_numbers: torch.Tensor, times: torch.Tensor,
+              fps: float, num_frames: int) -> torch.Tensor:
     """(M, 4, 4) float64 of the sampled frames, as given (not yet checked)."""
     if isinstance(poses, torch.Tensor):
         if poses.ndim != 3 or poses.shape[1:] != (4, 4) or not poses.is_floating_point():
@@ -80,14 +87,28 @@ def _matrices(poses: PosesInput, frame_indices: torch.Tensor, times: torch.Tenso
                          f"got {type(poses).__name__}")
     path = Path(poses)
     if path.is_dir():
-        return torch.stack([_pose_file(path, int(frame)) for frame in frame_indices.tolist()])
+        files = _pose_files(path)
+        return torch.stack([_pose_file(path, files, int(frame)) for frame in frame_numbers.tolist()])
     if not path.is_file():
         raise InputError(f"poses {path}: no such file or folder")
     return _tum(path, times, fps)
 
 
-def _pose_file(folder: Path, frame: int) -> torch.Tensor:
-    path = folder / f"{frame}.txt"
+def _pose_files(folder: Path) -> dict[int, Path]:
+    """The text files of a pose folder by the last number in their names (``20.txt``, ``frame-000020.pose.txt``)."""
+    files: dict[int, Path] = {}
+    for path in folder.iterdir():
+        found = _NUMBER.findall(path.stem) if path.suffix.lower() == ".txt" and not path.name.startswith(".") else []
+        if found:
+            number = int(found[-1])
+            if number in files:
+                raise InputError(f"poses {folder}: {files[number].name} and {path.name} both name frame {number}")
+            files[number] = path
+    return files
+
+
+def _pose_file(folder: Path, files: dict[int, Path], frame: int) -> torch.Tensor:
+    path = files.get(frame, folder / f"{frame}.txt")
     try:
         values = [float(v) for v in path.read_text().split()]
     except (OSError, ValueError) as error:
@@ -124,7 +145,8 @@ def _tum(path: Path, times: torch.Tensor, fps: float) -> torch.Tensor:
         worst = int(gap.argmax())
         raise InputError(f"poses {path}: no pose within {tolerance:.3f} s of the sampled frame at "
                          f"{float(times[worst]):.3f} s (nearest {float(stamps[nearest[worst]]):.3f} s); timestamps "
-                         f"must be seconds from the video's first frame, covering "
+                         f"must be seconds on the video's clock (from its first frame, or the seconds its images are "
+                         f"named by), covering "
                          f"{float(times[0]):.2f}-{float(times[-1]):.2f} s")
     picked = table[nearest]
     xyzw = picked[:, 4:8]

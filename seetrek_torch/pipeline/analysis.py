@@ -233,8 +233,9 @@ def analyze_source(source, config: SeeTrekConfig, detector, features: BinaryFeat
                                    tracker.intrinsics, frame_indices,
                                    (int(info.height), int(info.width)), info.name, tracker.appearance)
     if poses is not None:
-        known_rotations, known_centers, known = sampled_poses(poses, frame_indices, frame_times, info.fps,
-                                                             source.info.num_frames)
+        known_rotations, known_centers, known = sampled_poses(poses, frame_indices, frame_times + source.clock_start,
+                                                             info.fps, source.info.num_frames,
+                                                             source.frame_numbers(frame_indices))
         if objects is not None:
             objects = _onto_known_poses(objects, centers, status, known_centers, known, info.name)
         rotations, centers, status = known_rotations, known_centers, _known_status(known)

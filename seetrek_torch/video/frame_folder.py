@@ -8,8 +8,13 @@ Scans of indoor scenes are often handed out as frames: ScanNet's ``color/0.jpg, 
   hidden ones left out. Where a folder holds several numbered kinds (colour and depth frames side by side),
   it must be narrowed with a pattern (``seq-01/frame-*.color.png``), which the error names.
 - **Order and times**: names that all carry a distinct decimal number (TUM's and ARKitScenes' seconds) are
-  ordered by it, and the frames are shown at those times (``info.fps`` is then their mean rate). Others are
-  ordered by their numbers (``2.jpg`` before ``10.jpg``) and shown at ``fps``, 30 unless given (ScanNet's rate).
+  ordered by it, and the frames are shown at those times (``info.fps`` is then their mean rate; the first
+  name's seconds are :attr:`~.source.VideoSource.clock_start`, the clock of poses given with the frames).
+  Others are ordered by their numbers (``2.jpg`` before ``10.jpg``). Where each has a number of its own
+  that rises with the order, frames go by it (:meth:`~.source.VideoSource.frame_numbers`: ``color/20.jpg``
+  of a ScanNet export of every 10th frame is frame 20, whose pose is ``pose/20.txt``) and are shown at its
+  time at ``fps``, 30 unless given (ScanNet's rate; ``info.fps`` is then the mean rate of the frames there
+  are: 3 for every 10th); other names are shown one after another at ``fps``.
 - **Pixels**: the EXIF orientation of a phone's photos is applied, as image viewers do; grey, palette and
   alpha images come out as RGB, 16-bit ones rounded to 8 bits. Every image must have the first one's size.
 - **Speed**: images decode independently, so scans decode ahead on ``threads`` threads (one per core unless
@@ -24,7 +29,7 @@ import re
 from collections import deque
 from pathlib import Path
 from concurrent.futures import Future, ThreadPoolExecutor
-from typing import Iterator
+from typing import Iterator, Sequence
 
 import numpy as np
 import torch
@@ -59,9 +64,16 @@ class FrameFolderVideo(VideoSource):
             raise InputError(f"{path}: fps must be > 0, got {fps}")
         self._path = path
         self._threads = threads or available_cores()
-        files, self._seconds = sequence_files(path)
-        if self._seconds is not None and len(files) > 1:
-            fps = (len(files) - 1) / float(self._seconds[-1])
+        files, seconds = sequence_files(path)
+        self._clock_start = 0.0 if seconds is None else float(seconds[0])
+        self._numbers = _numbers_in_names(files) if seconds is None else None
+        if self._numbers is not None:  # frames numbered at fps; gaps where an export left frames out
+            spans = int(self._numbers[-1] - self._numbers[0])
+            seconds = (self._numbers - self._numbers[0]).double() / fps
+            fps = fps * (len(files) - 1) / spans if spans else fps
+        elif seconds is not None and len(files) > 1:
+            fps = (len(files) - 1) / float(seconds[-1] - seconds[0])
+        self._seconds = None if seconds is None else seconds - seconds[0]
         self._files = files
         first = _decoded_image(files[0])
         self._size = tuple(first.shape[1:])
@@ -72,6 +84,14 @@ class FrameFolderVideo(VideoSource):
     def files(self) -> list[str]:
         """The image of each frame, in frame order."""
         return list(self._files)
+
+    @property
+    def clock_start(self) -> float:
+        return self._clock_start
+
+    def frame_numbers(self, indices: Sequence[int] | Tensor) -> Tensor:
+        wanted = super().frame_numbers(indices)
+        return wanted if self._numbers is None else self._numbers[wanted]
 
     def _frame(self, index: int) -> Tensor:
         """uint8 ``(3, H, W)`` of frame ``index``, checked for the first image's size."""
@@ -118,8 +138,8 @@ class FrameFolderVideo(VideoSource):
 
 
 def sequence_files(path: str) -> tuple[list[str], Tensor | None]:
-    """The images of a folder or a pattern in frame order, and float64 ``(T,)`` the seconds in their names from
-    the first one's (None: the names carry none, and the images are ordered by their numbers).
+    """The images of a folder or a pattern in frame order, and float64 ``(T,)`` the seconds in their names
+    (None: the names carry none, and the images are ordered by their numbers).
 
     Raises:
         VideoReadError: no images, or a folder of several numbered kinds.
@@ -129,8 +149,7 @@ def sequence_files(path: str) -> tuple[list[str], Tensor | None]:
     if seconds is None:
         return sorted(files, key=_natural_key), None
     order = np.argsort(seconds, kind="stable")
-    ordered = np.asarray(seconds)[order]
-    return [files[i] for i in order], torch.from_numpy(ordered - ordered[0])
+    return [files[i] for i in order], torch.from_numpy(np.asarray(seconds)[order])
 
 
 def _image_files(path: str) -> list[str]:
@@ -188,6 +207,19 @@ def _seconds_in_names(files: list[str]) -> list[float] | None:
             return None
         seconds.append(float(found[-1]))
     return seconds if len(set(seconds)) == len(seconds) else None
+
+
+def _numbers_in_names(files: list[str]) -> Tensor | None:
+    """long ``(T,)`` the last whole number of each name without its suffix (ScanNet's ``20.jpg``, 7-Scenes'
+    ``frame-000020.color.png``), where every name in frame order has one and they rise; else None."""
+    numbers = []
+    for name in files:
+        found = _NUMBER.findall(os.path.splitext(os.path.basename(name))[0])
+        if not found:
+            return None
+        numbers.append(int(found[-1]))
+    rising = all(after > before for before, after in zip(numbers, numbers[1:]))
+    return torch.tensor(numbers, dtype=torch.long) if rising else None
 
 
 def _natural_key(name: str) -> list[tuple[int, int | str]]:

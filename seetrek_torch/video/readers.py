@@ -40,7 +40,8 @@ def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: flo
             container's frame count until a scan has measured it; PyAV reads files whose frames are not
             shown as stored, which decord turns wrongly, and streams with B-frames whose pts are their decode
             timestamps, whose frames decord reads by index wrongly); ignored for a tensor and images.
-        fps: frame rate of a tensor, and of images whose names carry no seconds (files carry their own).
+        fps: frame rate of a tensor, and of the frame numbers images are named by (files, and images named by
+            their seconds, carry their own times).
         decoder_threads: FFmpeg threads of PyAV's decoder, or threads decoding images; None: one per core.
 
     Raises:

@@ -164,6 +164,26 @@ class VideoSource:
         last = len(times) - 1
         return times[wanted.clamp(max=last)] + (wanted - last).clamp(min=0).double() / self._info.fps
 
+    def frame_numbers(self, indices: Sequence[int] | Tensor) -> Tensor:
+        """The numbers frames go by in the files that come with the video: a frame's index, but where images
+        are named by frame number, that number (ScanNet exported every 10th frame: ``color/20.jpg``, index 2,
+        is frame 20, whose pose is ``pose/20.txt``).
+
+        Args:
+            indices: ``(K,)`` frame indices in ``[0, info.num_frames)``.
+
+        Returns:
+            long ``(K,)``.
+        """
+        return torch.tensor(index_list(indices, self._info), dtype=torch.long)
+
+    @property
+    def clock_start(self) -> float:
+        """The first frame's time on the clock of the files that come with the video, in seconds: 0, but the
+        seconds the first image is named by (TUM RGB-D's ``rgb/1305031102.175304.png``, the clock of its
+        ``groundtruth.txt``). :meth:`frame_times` count from it."""
+        return 0.0
+
     def close(self) -> None:
         """Release the decoder; reading again reopens it."""
 
