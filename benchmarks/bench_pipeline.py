@@ -3,7 +3,7 @@
 Run from the repository root with the venv's python (needs OpenCV and Ultralytics, the ``test`` extra)::
 
     python benchmarks/bench_pipeline.py [--video PATH] [--size WxH] [--minutes M] [--runs R] [--json PATH]
-                                        [--fast-overrides JSON] [--methods reference,paper,fast,floor]
+                                        [--fast-overrides JSON] [--methods reference,paper,fast,floor,images]
                                         [--cache-dir DIR] [--kernels auto|avx2] [--smoke]
 
 The default input is a rendered 2-minute walk of several laps through the textured room (``smooth_path``, two laps
@@ -27,6 +27,9 @@ methods. Wall times are medians over ``--runs``; imports are outside the timed r
   RGB array), ``scan`` (our ``open_video(...).iter_sampled_with_grey(N, ...)``, what the analysis reads) and ``detector`` (our
   ``Detector.class_sets`` on chunks of sampled frames decoded ahead, outside the timer) at each detector setting.
   The floor of a configuration is ``decode`` + its ``detector``.
+- ``ours paper images`` (``--methods ...,images``; not run by default, run by ``--smoke``): ``ours paper`` on the
+  same frames as a folder of JPEG images (quality 95, written once beside the video), as ScanNet hands out its
+  scans; the report gives its wall time over the video's.
 
 Keyframe agreement with the reference: our K keyframes are matched one to one with the reference's (closest pairs
 first) when they lie within +-N source frames; for matched pairs the Jaccard index of the class sets (ours from
@@ -58,7 +61,9 @@ from run_record import cpu_kind, parse_size, source_state, versions
 HERE = Path(__file__).resolve().parent
 LAPS_PER_MINUTE = 2.0
 SMOKE_SECONDS, SMOKE_SIZE = 3.0, (240, 320)
-METHODS = ("reference", "paper", "fast", "floor")
+METHODS = ("reference", "paper", "fast", "floor", "images")
+DEFAULT_METHODS = METHODS[:4]  # images: only when asked for, and in --smoke
+JPEG_QUALITY = 95
 READ_AHEAD = 64  # sampled frames decoded before the detector floor times them
 PER_FRAME = ("detections", "class_sets")  # per-frame results: only for explain_agreement, not in the JSON
 # the environment of every job per --kernels: auto leaves the choices to each library
@@ -396,12 +401,38 @@ def build_jobs(args: argparse.Namespace, video: str) -> dict[str, tuple[str, dic
         jobs["ours paper"] = ("ours", {"video": video, "overrides": {}})
     if "fast" in args.methods:
         jobs["ours fast"] = ("ours", {"video": video, "overrides": args.fast_overrides})
+    if "images" in args.methods:
+        jobs["ours paper images"] = ("ours", {"video": str(frames_folder(Path(video), args.cache_dir)), "overrides": {}})
     if "floor" in args.methods:
         for config, overrides in ((paper, {}), (fast, args.fast_overrides)):
             jobs.setdefault(f"decode N={config.interval}", ("decode", {"video": video, "interval": config.interval}))
             jobs.setdefault(f"scan N={config.interval}", ("scan", {"video": video, "overrides": overrides}))
             jobs.setdefault(detector_job(config), ("detector", {"video": video, "overrides": overrides}))
     return jobs
+
+
+def frames_folder(video: Path, cache_dir: Path) -> Path:
+    """The frames of ``video`` as JPEG images ``000000.jpg``, ``000001.jpg``, ... in ``cache_dir``, written once
+    (a folder per video path, size and modification time; complete once its ``done`` file is there)."""
+    import hashlib
+
+    import av
+    from PIL import Image
+
+    from seetrek_torch.video.streams import shown_stream
+
+    stat = video.stat()
+    key = hashlib.sha256(f"{video.resolve()} {stat.st_size} {stat.st_mtime_ns} {JPEG_QUALITY}".encode()).hexdigest()[:16]
+    folder = cache_dir / f"frames-{key}"
+    if (folder / "done").exists():
+        return folder
+    folder.mkdir(parents=True, exist_ok=True)
+    began = time.perf_counter()
+    with av.open(str(video)) as container:
+        for number, frame in enumerate(container.decode(shown_stream(container))):
+            Image.fromarray(frame.to_ndarray(format="rgb24")).save(folder / f"{number:06d}.jpg", quality=JPEG_QUALITY)
+    (folder / "done").write_text(f"{number + 1} frames of {video}, written in {time.perf_counter() - began:.0f} s\n")
+    return folder
 
 
 def detector_job(config) -> str:
@@ -524,6 +555,7 @@ def ratios(results: dict[str, Any], floor: dict[str, Any], interval: int) -> dic
     return {"reference / ours paper": _ratio(ref, paper), "reference / ours fast": _ratio(ref, fast),
             "ours paper / floor paper": _ratio(paper, floor.get("paper")),
             "ours fast / floor fast": _ratio(fast, floor.get("fast")),
+            "ours paper images / ours paper": _ratio(results.get("ours paper images"), paper),
             "our scan / raw decode": _ratio(results.get(f"scan N={interval}"), results.get(f"decode N={interval}"))}
 
 
@@ -568,6 +600,7 @@ def targets(results: dict[str, Any], ratio: dict[str, Any], agreement: dict[str,
     lines = []
     for key, bound, better in (("reference / ours paper", 4.5, "higher"), ("reference / ours fast", 10.0, "higher"),
                                ("ours paper / floor paper", 1.25, "lower"), ("ours fast / floor fast", None, None),
+                               ("ours paper images / ours paper", None, None),
                                ("our scan / raw decode", None, None)):
         value = ratio.get(key)
         if value is None:
@@ -593,12 +626,14 @@ def _machine(kernels: str) -> dict[str, Any]:
     return {"cpu": cpu_info().to_dict(), "kernels_requested": kernels, "environment": KERNEL_ENVIRONMENTS[kernels]}
 
 
-def default_json(kernels: str) -> Path:
-    """``results/pipeline-<cpu kind>[-kernels-avx2].json``: named by the CPU and the kernels it ran with."""
+def default_json(kernels: str, methods: list[str]) -> Path:
+    """``results/pipeline-<cpu kind>[-kernels-avx2][-<methods>].json``: named by the CPU and the kernels it ran with,
+    and by the methods where they are not the default ones (a partial run never overwrites the full one)."""
     from seetrek_torch.runtime.cpu import cpu_info
 
     forced = "" if kernels == "auto" else f"-kernels-{kernels}"
-    return HERE / "results" / f"pipeline-{cpu_kind(cpu_info().to_dict())}{forced}.json"
+    subset = "" if sorted(methods) == sorted(DEFAULT_METHODS) else "-" + "-".join(methods)
+    return HERE / "results" / f"pipeline-{cpu_kind(cpu_info().to_dict())}{forced}{subset}.json"
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -610,7 +645,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--fast-overrides", type=json.loads, default=None,
                         help="SeeTrekConfig overrides of the fast profile, as JSON (default: the library's "
                              "PROFILES['fast'])")
-    parser.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated subset of {','.join(METHODS)}")
+    parser.add_argument("--methods", help=f"comma-separated subset of {','.join(METHODS)} (default "
+                                          f"{','.join(DEFAULT_METHODS)}; --smoke: all)")
     parser.add_argument("--cache-dir", type=Path,
                         help="where renders are cached (default $SEETREK_CACHE_DIR/bench, else "
                              "~/.cache/seetrek_torch/bench); the detector is found as usual")
@@ -636,7 +672,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         args.fast_overrides = PROFILES["fast"]
     if args.worker:
         return args
-    args.methods = args.methods.split(",")
+    args.methods = args.methods.split(",") if args.methods else list(METHODS if args.smoke else DEFAULT_METHODS)
     unknown = sorted(set(args.methods) - set(METHODS))
     if unknown:
         parser.error(f"unknown method(s) {unknown}; known: {', '.join(METHODS)}")
@@ -654,7 +690,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if args.smoke:
         args.seconds, args.size, args.runs = SMOKE_SECONDS, SMOKE_SIZE, 1
     if args.json is None:
-        args.json = args.cache_dir / "pipeline-smoke.json" if args.smoke else default_json(args.kernels)
+        args.json = args.cache_dir / "pipeline-smoke.json" if args.smoke else default_json(args.kernels, args.methods)
     return args
 
 
