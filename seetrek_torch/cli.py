@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import sys
 from pathlib import Path
@@ -48,16 +47,24 @@ def write_outputs(result, out_dir: Path) -> None:
     write_png(contact_sheet(result.images()), out_dir / "contact_sheet.png")
 
 
-def _output_name(video: str) -> str:
-    """The folder of a video's outputs: a file's stem; an image sequence's folder with its parent, ScanNet's
-    ``scene0000_00/color`` as ``scene0000_00_color`` (a pattern's glob characters and image suffix left out)."""
-    from .video.frame_folder import is_frame_sequence
+def _output_name(video: str, taken: set[str]) -> str:
+    """The folder of a video's outputs, not one in ``taken`` (which it joins): a file's stem; an image sequence's
+    name with ``_`` for ``/`` and without glob characters or an image suffix (ScanNet's ``scene0000_00/color`` as
+    ``scene0000_00_color``); ``_2``, ``_3``, ... after a name given already."""
+    from .video.frame_names import IMAGE_SUFFIXES, is_frame_sequence, sequence_name
 
-    path = Path(os.path.normpath(video))
-    if not is_frame_sequence(video):
-        return path.stem
-    last = path.name if path.is_dir() else path.stem
-    return re.sub(r"[*?\[\]]", "", f"{path.parent.name}_{last}" if path.parent.name else last).strip("_-. ")
+    if is_frame_sequence(video):
+        name = sequence_name(video)
+        name = name[: -len(Path(name).suffix)] if name.lower().endswith(IMAGE_SUFFIXES) else name
+        name = re.sub(r"_+", "_", re.sub(r"[*?\[\]/]", "_", name)).strip("_-. ") or "frames"
+    else:
+        name = Path(video).stem or "video"
+    unique, number = name, 1
+    while unique in taken:
+        number += 1
+        unique = f"{name}_{number}"
+    taken.add(unique)
+    return unique
 
 
 def _intrinsics(value: Optional[str]):
@@ -122,9 +129,9 @@ def _run(argv: Sequence[str]) -> int:
     except SeeTrekError as exc:
         print(f"seetrek: error: {exc}", file=sys.stderr)
         return 2
-    failures = 0
+    failures, taken = 0, set()
     for video in args.videos:
-        out_dir = args.out / _output_name(video)
+        out_dir = args.out / _output_name(video, taken)
         try:
             write_outputs(model(video, question=args.question, poses=args.poses), out_dir)
         except SeeTrekError as exc:

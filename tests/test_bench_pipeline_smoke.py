@@ -32,7 +32,7 @@ def test_pipeline_benchmark_smoke_run(tmp_path, built_detector):
     assert "speed probe before each job" in printed
     assert set(data) >= {"settings", "environment", "video", "results", "floor", "ratios", "agreement", "runs", "total_s"}
     rows = data["results"]
-    assert {"reference", "ours paper", "ours fast"} <= set(rows)
+    assert {"reference", "ours paper", "ours fast", "ours paper images"} <= set(rows)  # --smoke runs every method
     for kind in ("decode", "scan", "detector"):
         assert any(name.startswith(kind) for name in rows), kind
     for name, row in rows.items():
@@ -42,6 +42,8 @@ def test_pipeline_benchmark_smoke_run(tmp_path, built_detector):
     assert reference["error"] is None and reference["frames"] == 90 and reference["sampled"] == 23
     assert len(reference["keyframes"]) == 8 and len(reference["keyframe_classes"]) == 8
     assert {"decode", "orb_matching", "essential_pose", "yolo", "selection"} <= set(reference["stages"])
+    assert rows["ours paper images"]["frames"] == 90 and len(rows["ours paper images"]["keyframes"]) == 8
+    assert len(list((tmp_path / "cache").glob("frames-*/*.jpg"))) == 90  # the walk's frames, as images
     for name in ("ours paper", "ours fast"):
         assert len(rows[name]["keyframes"]) == 8 and rows[name]["outputs"]["keyframes"][0] == 8
         assert {"setup", "analyze", "encode"} <= set(rows[name]["stages"])

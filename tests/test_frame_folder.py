@@ -1,6 +1,9 @@
 """Tests of image sequences as videos: folders of frames and glob patterns (ScanNet, TUM, 7-Scenes layouts)."""
 
 import math
+import os
+import subprocess
+import sys
 import threading
 import time
 
@@ -87,18 +90,69 @@ def test_images_come_out_as_viewers_show_them(frames, tmp_path):
     assert torch.equal(rgba, torch.full((3, 4, 5), 200, dtype=torch.uint8))
 
 
+def depth(index: int) -> Image.Image:
+    return Image.fromarray(np.full((HEIGHT, WIDTH), 1000 + index, dtype=np.uint16))  # 16-bit millimetres
+
+
 def test_a_folder_of_several_kinds_is_narrowed_by_a_pattern(frames, tmp_path):
-    for index in range(3):  # 7-Scenes: colour and depth of each frame side by side
-        save(frames[index], tmp_path / f"frame-{index:06d}.color.png")
-        Image.fromarray(np.full((HEIGHT, WIDTH), index, dtype=np.uint16)).save(tmp_path / f"frame-{index:06d}.depth.png")
-    with pytest.raises(VideoReadError, match=r"several kinds: frame-\*\.color\.png \(3\), frame-\*\.depth\.png \(3\)"):
-        open_video(tmp_path)
-    with open_video(tmp_path / "frame-*.color.png") as source:
-        assert source.info.num_frames == 3 and source.info.name.endswith("frame-*.color.png")
-        assert torch.equal(source.read([0, 1, 2]), frames[:3])
+    seven_scenes, replica, tum_like = (tmp_path / name for name in ("seq-01", "replica", "rgbd"))
+    for folder in (seven_scenes, replica, tum_like):
+        folder.mkdir()
+    for index in range(3):
+        save(frames[index], seven_scenes / f"frame-{index:06d}.color.png")  # 7-Scenes: both kinds side by side
+        depth(index).save(seven_scenes / f"frame-{index:06d}.depth.png")
+        save(frames[index], replica / f"frame{index:06d}.png")  # Replica: "depth" sorts before "frame"
+        depth(index).save(replica / f"depth{index:06d}.png")
+        save(frames[index], tum_like / f"{index:06d}.png")  # colour's names are a prefix of depth's
+        depth(index).save(tum_like / f"{index:06d}_depth.png")
+    with pytest.raises(VideoReadError, match=r"several kinds: frame-\*\.color\.png \(3, RGB\), "
+                                             r"frame-\*\.depth\.png \(3, I;16\)") as caught:
+        open_video(seven_scenes)
+    with pytest.raises(VideoReadError, match="several kinds"):
+        open_video(seven_scenes / "*.png")  # a pattern of both kinds is no way around it
+    for folder, suggested in ((seven_scenes, "frame-*.color.png"), (replica, "frame*.png"),
+                              (tum_like, "[0-9][0-9][0-9][0-9][0-9][0-9].png")):
+        with pytest.raises(VideoReadError) as caught:
+            open_video(folder)
+        assert str(caught.value).endswith(f"such as {str(folder / suggested)!r}")
+        with open_video(folder / suggested) as source:  # the pattern it names picks the colour frames
+            assert source.info.num_frames == 3 and torch.equal(source.read([0, 1, 2]), frames[:3])
+    with open_video(seven_scenes / "frame-*.color.png") as source:
+        assert source.info.name == f"{tmp_path.name}/seq-01/frame-*.color.png"  # its last two folders, the pattern
 
 
-def test_folders_and_patterns_without_usable_images(frames, tmp_path):
+def test_names_that_are_not_seconds_and_a_stray_image(frames, tmp_path):
+    renders, arkit, multi = (tmp_path / name for name in ("renders", "arkit", "scans"))
+    renders.mkdir()
+    arkit.mkdir()
+    for index in range(4):  # a version and a frame number, not seconds
+        save(frames[index], renders / f"render_v2.{1001 + index}.png")
+    with open_video(renders) as source:
+        assert source.info.fps == 30.0 and source.frame_numbers([0, 3]).tolist() == [1001, 1004]
+    stems = ["41069021_3051.384", "41069021_3051.5", "41069021_3052", "41069021_3052.25"]  # seconds written as %g
+    for place in (3, 0, 2, 1):
+        save(frames[place], arkit / f"{stems[place]}.png")
+    save(frames[5], arkit / "preview.png")
+    with pytest.warns(UserWarning, match="1 image.*left out: preview.png"):
+        source = open_video(arkit)
+    with source:
+        assert source.info.num_frames == 4 and torch.equal(source.read([0, 1, 2, 3]), frames[:4])
+        assert source.frame_times([2]).tolist() == pytest.approx([3052 - 3051.384])
+        assert source.clock_start == pytest.approx(3051.384)
+    for scene, part in (("scene0000_00", frames[:3]), ("scene0001_00", frames[3:6])):
+        (multi / scene / "color").mkdir(parents=True)
+        for index, frame in enumerate(part):
+            save(frame, multi / scene / "color" / f"{index}.png")
+    with open_video(multi / "*" / "color" / "*.png") as source:  # one folder after another
+        assert torch.equal(source.read(list(range(6))), frames[:6])
+
+
+def test_folders_and_patterns_without_usable_images(frames, tmp_path, monkeypatch):
+    floats = tmp_path / "floats"
+    floats.mkdir()
+    Image.fromarray(np.zeros((4, 5), dtype=np.float32)).save(floats / "0.tif")
+    with pytest.raises(VideoReadError, match="0.tif: holds floating-point samples"):
+        open_video(floats)
     scene = tmp_path / "scene0000_00"
     for part in ("color", "depth", "pose"):
         (scene / part).mkdir(parents=True)
@@ -116,6 +170,48 @@ def test_folders_and_patterns_without_usable_images(frames, tmp_path):
             source.read([1])
         with pytest.raises(VideoReadError, match=r"2\.jpg: cannot be read as an image"):
             list(source.iter_sampled(2))
+    for name, value in (("YOLO_OFFLINE", "True"), ("YOLO_AUTOINSTALL", "False"), ("YOLO_CONFIG_DIR", str(tmp_path))):
+        monkeypatch.setenv(name, value)  # read when Ultralytics is first imported: it must not install pi-heif
+    import ultralytics.utils.patches  # noqa: F401 - replaces PIL's Image.open, as a user's YOLO import does
+
+    with open_video(mixed) as source, pytest.raises(VideoReadError, match=r"2\.jpg: cannot be read as an image"):
+        source.read([2])
+
+
+def test_the_working_folder_and_names_that_are_not_utf8(frames, tmp_path, monkeypatch):
+    from seetrek_torch.pipeline.cache import content_hash
+
+    for index in range(3):
+        save(frames[index], os.path.join(os.fsencode(tmp_path), b"caf\xe9_%d.png" % index))  # Latin-1 names
+    monkeypatch.chdir(tmp_path)
+    with open_video(".") as source:
+        assert source.info.num_frames == 3 and source.info.name == os.path.join(*tmp_path.parts[-2:])
+    assert len(content_hash(".")) == 64
+
+
+def test_a_stalled_image_read_keeps_no_process_from_exiting(frames, tmp_path):
+    for index in range(6):
+        save(frames[index], tmp_path / f"{index}.png")
+    script = f"""
+import time
+from seetrek_torch.errors import VideoReadError
+from seetrek_torch.video import frame_folder, open_video
+decoded = frame_folder._decoded_image
+def stalled(path):  # a read that hangs, as on a mount whose server went away
+    if path.endswith("4.png"):
+        time.sleep(120)
+    return decoded(path)
+frame_folder._decoded_image = stalled
+try:
+    list(open_video({str(tmp_path)!r}).iter_sampled(1))
+except VideoReadError as error:
+    print("raised:", error)
+"""
+    began = time.monotonic()
+    run = subprocess.run([sys.executable, "-c", script], env={**os.environ, "SEETREK_DECODE_TIMEOUT": "2"},
+                         capture_output=True, text=True, timeout=100)
+    assert "raised:" in run.stdout and "made no progress for 2 s" in run.stdout, run.stderr[-2000:]
+    assert time.monotonic() - began < 60  # not held until the 120 s read ends
 
 
 def test_a_scan_stopped_early_stops_its_decoding_threads(frames, tmp_path):

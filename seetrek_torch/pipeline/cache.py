@@ -16,7 +16,7 @@ import torch
 from ..config import SeeTrekConfig
 from ..errors import InputError, SeeTrekError
 from ..runtime.files import write_atomically
-from ..video.frame_folder import is_frame_sequence, sequence_files
+from ..video.frame_names import image_sequence, is_frame_sequence
 from .results import ANALYSIS_VERSION, SeeTrekResult, VideoAnalysis
 
 __all__ = ["AnalysisCache", "content_hash", "encode_cached", "json_value", "CACHE_VERSION"]
@@ -32,7 +32,7 @@ def _files_hash(paths: tuple[str, ...], stats: tuple[tuple[int, int], ...]) -> s
     digest = hashlib.sha256()
     for path in paths:
         if len(paths) > 1:  # the frames of an image sequence: renaming or reordering them changes the video
-            digest.update(f"{os.path.basename(path)}\0".encode())
+            digest.update(os.fsencode(os.path.basename(path)) + b"\0")
         with open(path, "rb") as handle:
             while chunk := handle.read(_CHUNK):
                 digest.update(chunk)
@@ -53,7 +53,7 @@ def content_hash(video: Union[str, os.PathLike, torch.Tensor]) -> str:
     if not isinstance(video, (str, os.PathLike)):
         raise InputError(f"content_hash: expected a path or a tensor, got {type(video).__name__}")
     path = os.path.abspath(os.fspath(video))
-    paths = sequence_files(path)[0] if is_frame_sequence(path) else [path]
+    paths = image_sequence(path).files if is_frame_sequence(path) else [path]
     stats = [os.stat(file) for file in paths]
     return _files_hash(tuple(paths), tuple((stat.st_size, stat.st_mtime_ns) for stat in stats))
 

@@ -17,7 +17,8 @@ from torch import Tensor
 
 from ..errors import InputError, VideoReadError
 from .decord_reader import decord_unless_turned
-from .frame_folder import FrameFolderVideo, is_frame_sequence
+from .frame_folder import FrameFolderVideo
+from .frame_names import is_frame_sequence
 from .pyav_reader import PyAVVideo
 from .source import VideoSource
 from .tensor_reader import TensorVideo
@@ -35,7 +36,7 @@ def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: flo
 
     Args:
         video: a path; a folder of images, one per frame, or a glob pattern naming them
-            (:mod:`.frame_folder`: ScanNet's ``color/``, TUM's ``rgb/``); or a uint8 ``(T, 3, H, W)`` RGB tensor.
+            (:mod:`.frame_folder`, :mod:`.frame_names`: ScanNet's ``color/``, TUM's ``rgb/``); or a uint8 ``(T, 3, H, W)`` RGB tensor.
         reader: ``"auto"`` or ``"pyav"`` (PyAV scans and reads), or ``"decord"`` (which trusts the
             container's frame count until a scan has measured it; PyAV reads files whose frames are not
             shown as stored, which decord turns wrongly, and streams with B-frames whose pts are their decode
@@ -47,7 +48,8 @@ def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: flo
     Raises:
         InputError: a tensor of the wrong dtype or shape, or an unknown reader.
         VideoReadError: a file that is missing, empty, unreadable, or holds no frames; a folder or pattern
-            without images, or whose images are unreadable or of different sizes.
+            that cannot be listed, without images or with several kinds of them (an unreadable image, or one of
+            another size than the first, raises when it is read).
     """
     if reader not in READERS:
         raise InputError(f"open_video: reader must be one of {READERS}, got {reader!r}")
