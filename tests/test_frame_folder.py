@@ -1,6 +1,5 @@
 """Tests of image sequences as videos: folders of frames and glob patterns (ScanNet, TUM, 7-Scenes layouts)."""
 
-import math
 import os
 import subprocess
 import sys
@@ -13,6 +12,7 @@ import torch
 from PIL import Image
 
 from seetrek_torch.errors import InputError, VideoReadError
+from seetrek_torch.geometry.intrinsics import default_intrinsics
 from seetrek_torch.testing import render_room, smooth_path
 from seetrek_torch.video import open_video
 from seetrek_torch.video.grey import grey_frames
@@ -23,10 +23,8 @@ NUM_FRAMES, HEIGHT, WIDTH = 12, 60, 80
 @pytest.fixture(scope="module")
 def frames() -> torch.Tensor:
     """12 distinct views of the rendered room, uint8 (12, 3, 60, 80)."""
-    focal = 0.5 * WIDTH / math.tan(math.radians(30.0))
-    intrinsics = torch.tensor([[focal, 0.0, WIDTH / 2], [0.0, focal, HEIGHT / 2], [0.0, 0.0, 1.0]])
     rotations, centers = smooth_path(NUM_FRAMES)
-    return render_room(rotations, centers, intrinsics, (HEIGHT, WIDTH))
+    return render_room(rotations, centers, default_intrinsics(HEIGHT, WIDTH).float(), (HEIGHT, WIDTH))
 
 
 def save(frame: torch.Tensor, path, **options) -> None:
