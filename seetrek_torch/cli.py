@@ -116,8 +116,9 @@ def _run(argv: Sequence[str]) -> int:
     _add_settings(parser)
     parser.add_argument("--question", default=None, help="question appended to the prompt")
     parser.add_argument("--poses", type=Path, default=None,
-                        help="known camera-to-world poses in metres for the one VIDEO: a TUM file (seconds from the "
-                             "video's start) or a folder of per-frame 4x4 text files (ScanNet's pose/)")
+                        help="known camera poses in metres for the one VIDEO: a TUM or ARKitScenes (.traj) trajectory "
+                             "(seconds from the video's start, or on the clock of images named by their seconds) or a "
+                             "folder of per-frame 4x4 camera-to-world text files (ScanNet's pose/)")
     args = parser.parse_args(argv)
     if args.poses is not None and len(args.videos) != 1:
         parser.error(f"--poses belongs to one video, got {len(args.videos)}")

@@ -197,8 +197,10 @@ def test_known_poses_replace_the_odometry_in_metres(built_detector, walk_video, 
 
 
 def test_frames_exported_as_images_find_their_poses(built_detector, walk_video, walk_poses, tmp_path):
-    """ScanNet exported every 3rd frame (color/3.png goes with pose/3.txt), and TUM RGB-D's rgb/ named by the
-    second each frame was taken, on the clock of its groundtruth.txt."""
+    """ScanNet exported every 3rd frame (color/3.png goes with pose/3.txt); TUM RGB-D's rgb/ named by the second
+    each frame was taken, on the clock of its groundtruth.txt; ARKitScenes' lowres_wide/ and lowres_wide.traj
+    (world-to-camera, the rotation as an axis times its angle)."""
+    from kornia.geometry.conversions import rotation_matrix_to_axis_angle
     from PIL import Image
 
     from seetrek_torch.video import open_video
@@ -208,24 +210,31 @@ def test_frames_exported_as_images_find_their_poses(built_detector, walk_video, 
     with open_video(walk_video) as source:
         frames = source.read(list(range(90)))
     kept = list(range(0, 90, 3))
-    color, pose, rgb = (tmp_path / name for name in ("color", "pose", "rgb"))
-    for folder in (color, pose, rgb):
+    color, pose, rgb, wide = (tmp_path / name for name in ("color", "pose", "rgb", "lowres_wide"))
+    for folder in (color, pose, rgb, wide):
         folder.mkdir()
     clock = 1305031102.175304
     for frame in kept:
         image = Image.fromarray(frames[frame].permute(1, 2, 0).numpy())
         image.save(color / f"{frame}.png")
         image.save(rgb / f"{clock + frame / 30:.6f}.png")
+        image.save(wide / f"41069021_{3051.384 + frame / 30:.3f}.png")
         (pose / f"{frame}.txt").write_text("\n".join(" ".join(f"{v:.9f}" for v in row) for row in matrices[frame].tolist()))
     ground_truth = tmp_path / "groundtruth.txt"  # at 100 Hz, as TUM's motion capture
     stamps = torch.arange(0, 300, dtype=torch.float64) / 100
     along = (stamps * 30).round().long().clamp(max=89)
     write_tum_trajectory(ground_truth, clock + stamps, rotations[along], centers[along])
+    world_to_camera = torch.linalg.inv(matrices)
+    axis_angles = rotation_matrix_to_axis_angle(world_to_camera[:, :3, :3])
+    traj = tmp_path / "lowres_wide.traj"
+    traj.write_text("".join(f"{3051.384 + frame / 30:.6f} " + " ".join(f"{v:.9f}" for v in [*axis_angles[frame].tolist(),
+                                                                                      *world_to_camera[frame, :3, 3].tolist()])
+                            + "\n" for frame in range(90)))
     with open_video(color) as source:
         assert source.info.fps == pytest.approx(10.0) and source.frame_numbers([0, 1, 29]).tolist() == [0, 3, 87]
         assert source.frame_times([1]).tolist() == pytest.approx([0.1])
     seetrek = SeeTrek(interval=2)
-    for video, poses in ((color, pose), (rgb, ground_truth)):
+    for video, poses in ((color, pose), (rgb, ground_truth), (wide, traj)):
         analysis = seetrek.analyze(video, poses=poses)
         numbers = torch.tensor(kept)[analysis.frame_indices]
         truth = torch.linalg.inv(matrices[0]) @ matrices[numbers]
@@ -256,6 +265,10 @@ def test_bad_poses_fail_clearly_or_leave_frames_out(walk_poses, tmp_path):
     late.write_text("\n".join(f"{100 + i / 30:.6f} 0 0 0 0 0 0 1" for i in range(90)))
     with pytest.raises(InputError, match="late.txt: no pose within"):
         sampled_poses(late, frames, times, 30.0, 90)
+    mixed = tmp_path / "mixed.traj"
+    mixed.write_text("0.0 0 0 0 0 0 0\n0.1 0 0 0 0 0 0 1\n")  # an ARKitScenes line, then a TUM one
+    with pytest.raises(InputError, match="mixed.traj: not a TUM trajectory.*line 2 has 8 values, not 7"):
+        sampled_poses(mixed, frames, times, 30.0, 90)
     with pytest.raises(InputError, match="reach frame 88"):
         sampled_poses(matrices[:50], frames, times, 30.0, 90)
     with pytest.raises(InputError, match="no readable 4x4 pose at 200.txt"):

@@ -1,12 +1,14 @@
 """Camera poses given with a video (ScanNet, ARKitScenes, TUM-style scans record them): read and checked.
 
-Three forms, camera-to-world 4x4 in metres: a TUM trajectory file (``timestamp tx ty tz qx qy qz qw`` per
-line, timestamps in seconds on the video's clock, matched to the times the frames are shown at: from its first
-frame, or the seconds its images are named by, TUM RGB-D's own ``groundtruth.txt``), a ``(T, 4, 4)`` tensor
-with one pose per source frame, or a folder of per-frame 4x4 text files named by frame number (ScanNet's
-``pose/0.txt``, ``pose/1.txt``, ...; 7-Scenes' ``frame-000000.pose.txt``: the last number in the name). A pose that is not finite or not rigid (ScanNet writes
-``-inf`` where its tracking failed) leaves its frame without a pose, with a warning; the poses come out
-relative to the first frame that has one, the world of :class:`~seetrek_torch.pipeline.results.VideoAnalysis`.
+Three forms, in metres: a trajectory file, TUM's (``timestamp tx ty tz qx qy qz qw`` per line, camera-to-world)
+or ARKitScenes' ``lowres_wide.traj`` (``timestamp rx ry rz tx ty tz``, world-to-camera with the rotation as an
+axis times its angle), timestamps in seconds on the video's clock, matched to the times the frames are shown
+at: from its first frame, or the seconds its images are named by (TUM RGB-D's own ``groundtruth.txt``,
+ARKitScenes' ``lowres_wide/41069021_3051.384.png``); a camera-to-world ``(T, 4, 4)`` tensor
+with one pose per source frame; or a folder of per-frame camera-to-world 4x4 text files named by frame number
+(ScanNet's ``pose/0.txt``, ``pose/1.txt``, ...; 7-Scenes' ``frame-000000.pose.txt``: the last number in the name).
+A pose that is not finite or not rigid (ScanNet writes ``-inf`` where its tracking failed) leaves its frame
+without a pose, with a warning; the poses come out relative to the first frame that has one, the world of :class:`~seetrek_torch.pipeline.results.VideoAnalysis`.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from pathlib import Path
 from typing import Union
 
 import torch
-from kornia.geometry.conversions import quaternion_to_rotation_matrix
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix, quaternion_to_rotation_matrix
 
 from ..errors import InputError
 
@@ -34,9 +36,10 @@ def sampled_poses(poses: PosesInput, frame_indices: torch.Tensor, times: torch.T
     """The given poses of the sampled frames, relative to the first of them that has one.
 
     Args:
-        poses: a TUM file, a (T, 4, 4) tensor per source frame, or a folder of per-frame 4x4 text files.
+        poses: a TUM or ARKitScenes trajectory file, a (T, 4, 4) tensor per source frame, or a folder of
+            per-frame 4x4 text files.
         frame_indices: (M,) long source frame numbers of the sampled frames.
-        times: (M,) float64 seconds at which they are shown, on the poses' clock (a TUM file's timestamps are
+        times: (M,) float64 seconds at which they are shown, on the poses' clock (a trajectory file's timestamps are
             matched to these, within half a frame at ``fps``).
         fps, num_frames: of the source (its mean frame rate).
         frame_numbers: (M,) long numbers the frames' pose files go by (images named by frame number: ScanNet's
@@ -83,15 +86,15 @@ def _matrices(poses: PosesInput, frame_indices: torch.Tensor, frame_numbers: tor
                              f"frame {int(frame_indices.max())} of {num_frames}")
         return poses[frame_indices].double()
     if not isinstance(poses, (str, os.PathLike)):
-        raise InputError(f"poses must be a TUM file, a folder of 4x4 text files or a (T, 4, 4) tensor, "
-                         f"got {type(poses).__name__}")
+        raise InputError(f"poses must be a TUM or ARKitScenes trajectory file, a folder of 4x4 text files or a "
+                         f"(T, 4, 4) tensor, got {type(poses).__name__}")
     path = Path(poses)
     if path.is_dir():
         files = _pose_files(path)
         return torch.stack([_pose_file(path, files, int(frame)) for frame in frame_numbers.tolist()])
     if not path.is_file():
         raise InputError(f"poses {path}: no such file or folder")
-    return _tum(path, times, fps)
+    return _timed_file(path, times, fps)
 
 
 def _pose_files(folder: Path) -> dict[int, Path]:
@@ -118,23 +121,25 @@ def _pose_file(folder: Path, files: dict[int, Path], frame: int) -> torch.Tensor
     return torch.tensor(values, dtype=torch.float64).reshape(4, 4)
 
 
-def _tum(path: Path, times: torch.Tensor, fps: float) -> torch.Tensor:
-    """The TUM poses nearest to ``times`` (seconds), within half a frame interval (and 10 ms)."""
+def _timed_file(path: Path, times: torch.Tensor, fps: float) -> torch.Tensor:
+    """The poses of a TUM or ARKitScenes trajectory nearest to ``times`` (seconds), within half a frame interval
+    (and 10 ms); which of the two by the values on a line (8: TUM, 7: ARKitScenes)."""
     rows = []
     try:
         for number, line in enumerate(path.read_text().splitlines(), 1):
             if line.strip() and not line.lstrip().startswith("#"):
                 values = [float(v) for v in line.split()]
-                if len(values) != 8:
-                    raise ValueError(f"line {number} has {len(values)} values, not 8")
+                if len(values) not in _FORMATS or (rows and len(values) != len(rows[0])):
+                    raise ValueError(f"line {number} has {len(values)} values, not "
+                                     f"{len(rows[0]) if rows else ' or '.join(map(str, _FORMATS))}")
                 rows.append(values)
     except (OSError, UnicodeDecodeError, ValueError) as error:
-        raise InputError(f"poses {path}: not a TUM trajectory ({error})") from error
+        raise InputError(f"poses {path}: not a TUM trajectory (timestamp tx ty tz qx qy qz qw) or an ARKitScenes "
+                         f"one (timestamp rx ry rz tx ty tz) ({error})") from error
     if not rows:
         raise InputError(f"poses {path}: holds no pose")
     table = torch.tensor(rows, dtype=torch.float64)
-    order = table[:, 0].argsort()
-    table = table[order]
+    table = table[table[:, 0].argsort()]
     stamps = table[:, 0].contiguous()
     right = torch.searchsorted(stamps, times).clamp(max=len(stamps) - 1)
     left = (right - 1).clamp(min=0)
@@ -146,18 +151,35 @@ def _tum(path: Path, times: torch.Tensor, fps: float) -> torch.Tensor:
         raise InputError(f"poses {path}: no pose within {tolerance:.3f} s of the sampled frame at "
                          f"{float(times[worst]):.3f} s (nearest {float(stamps[nearest[worst]]):.3f} s); timestamps "
                          f"must be seconds on the video's clock (from its first frame, or the seconds its images are "
-                         f"named by), covering "
-                         f"{float(times[0]):.2f}-{float(times[-1]):.2f} s")
-    picked = table[nearest]
-    xyzw = picked[:, 4:8]
-    matrices = torch.eye(4, dtype=torch.float64).repeat(len(picked), 1, 1)
+                         f"named by), covering {float(times[0]):.2f}-{float(times[-1]):.2f} s")
+    return _FORMATS[table.shape[1]](table[nearest, 1:])
+
+
+def _tum_matrices(values: torch.Tensor) -> torch.Tensor:
+    """(M, 4, 4) camera-to-world of TUM's ``tx ty tz qx qy qz qw``; NaN where the quaternion is not a rotation."""
+    xyzw = values[:, 3:7]
     norms = xyzw.norm(dim=1, keepdim=True)
     wxyz = torch.cat([xyzw[:, 3:], xyzw[:, :3]], dim=1) / norms.clamp(min=1e-12)
+    matrices = torch.eye(4, dtype=torch.float64).repeat(len(values), 1, 1)
     matrices[:, :3, :3] = quaternion_to_rotation_matrix(wxyz)
-    matrices[:, :3, 3] = picked[:, 1:4]
-    bad = ~torch.isfinite(picked[:, 1:]).all(dim=1) | ((norms.squeeze(1) - 1).abs() > 0.01)
-    matrices[bad] = float("nan")  # a quaternion that is not a rotation: left to the rigidity check
+    matrices[:, :3, 3] = values[:, :3]
+    bad = ~torch.isfinite(values).all(dim=1) | ((norms.squeeze(1) - 1).abs() > 0.01)
+    matrices[bad] = float("nan")  # left to the rigidity check
     return matrices
+
+
+def _arkitscenes_matrices(values: torch.Tensor) -> torch.Tensor:
+    """(M, 4, 4) camera-to-world of ARKitScenes' ``rx ry rz tx ty tz``: the world-to-camera rotation as an axis
+    times its angle, and translation (its ``lowres_wide.traj``), inverted."""
+    rotations = axis_angle_to_rotation_matrix(values[:, :3])
+    matrices = torch.eye(4, dtype=torch.float64).repeat(len(values), 1, 1)
+    matrices[:, :3, :3] = rotations.transpose(1, 2)
+    matrices[:, :3, 3] = -(rotations.transpose(1, 2) @ values[:, 3:6, None])[..., 0]
+    matrices[~torch.isfinite(values).all(dim=1)] = float("nan")
+    return matrices
+
+
+_FORMATS = {8: _tum_matrices, 7: _arkitscenes_matrices}  # values per line: the timestamp and the pose
 
 
 def _rigid(matrices: torch.Tensor) -> torch.Tensor:
