@@ -63,7 +63,8 @@ class SeeTrekConfig:
         bev_plane: ``"xz"`` projects onto the ground plane of the first camera (top-down);
             ``"xy"`` reproduces the paper's literal X-Y plot.
         reader: ``"auto"`` or ``"pyav"`` (PyAV), or ``"decord"``.
-        decoder_threads: FFmpeg threads decoding a file with PyAV; None lets FFmpeg choose. 1 by
+        decoder_threads: FFmpeg threads decoding a file with PyAV, or threads decoding the images of an image
+            sequence; None lets FFmpeg choose (images: one per core, at most 8). 1 by
             default: the analysis keeps every core busy anyway, and one decoder thread spends a quarter
             less CPU time than FFmpeg's frame threads (2-minute walk: 1.6 s less wall time).
         chunk_size: sampled frames decoded and processed together, at most: a chunk's RGB stays within 4
