@@ -95,13 +95,15 @@ def _add_settings(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--detector", default=None, help=f"'yolo26n' or a YOLO .onnx path ({defaults.detector})")
     parser.add_argument("--profile", choices=sorted(PROFILES), default="paper",
                         help="'paper' (the paper's settings) or 'fast' (see seetrek_torch.config.PROFILES)")
+    parser.add_argument("--frame-rate", type=float, default=None,
+                        help="frames a second of a folder of images named by frame number (30, ScanNet's)")
     parser.add_argument("--objects", action="store_true", default=None,
                         help="beyond the paper: place the detected objects in 3D, on the plots and in the prompt")
 
 
 def _settings(args: argparse.Namespace) -> dict:
     given = {name: getattr(args, name)
-             for name in ("interval", "keyframes", "selection", "intrinsics", "detector", "objects")}
+             for name in ("interval", "keyframes", "selection", "intrinsics", "detector", "objects", "frame_rate")}
     return {**PROFILES[args.profile], **{name: value for name, value in given.items() if value is not None}}
 
 

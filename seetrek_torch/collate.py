@@ -95,9 +95,10 @@ class UniformFrames:
 
 
 def uniform_frames(video: Any, keyframes: int, question: str, error: str = "", bounds: Optional[tuple] = None,
-                   reader: str = "auto", frame_size: Optional[int] = None) -> UniformFrames:
-    """K frames evenly spaced over the video, or over ``bounds`` (seconds), downscaled to ``frame_size``."""
-    with open_video(video, reader=reader) as source:
+                   reader: str = "auto", frame_size: Optional[int] = None, fps: Optional[float] = None) -> UniformFrames:
+    """K frames evenly spaced over the video, or over ``bounds`` (seconds), downscaled to ``frame_size``;
+    ``fps``: of a tensor or of images named by frame number (:func:`~seetrek_torch.video.open_video`)."""
+    with open_video(video, reader=reader, fps=fps) as source:
         info = source.info
         first, last = 0, info.num_frames - 1
         if bounds is not None:
@@ -223,7 +224,7 @@ class SeeTrekCollator:
                 return None
             try:
                 fallback = uniform_frames(item["video"], c.keyframes, item["question"], str(error), item.get("bounds"),
-                                          c.reader, self.seetrek.preset.get("frame_size"))
+                                          c.reader, self.seetrek.preset.get("frame_size"), c.frame_rate)
             except Exception as read_error:
                 raise ItemError(f"item {index} ({name}): {error}; the uniform fallback cannot read frames "
                                 f"either: {read_error}", index, name) from read_error

@@ -63,6 +63,8 @@ class SeeTrekConfig:
         bev_plane: ``"xz"`` projects onto the ground plane of the first camera (top-down);
             ``"xy"`` reproduces the paper's literal X-Y plot.
         reader: ``"auto"`` or ``"pyav"`` (PyAV), or ``"decord"``.
+        frame_rate: frames a second of a tensor, and of images named by frame number (a KITTI-style folder at
+            10); None: 30, ScanNet's. Files, and images named by their seconds, carry their own times.
         decoder_threads: FFmpeg threads decoding a file with PyAV, or threads decoding the images of an image
             sequence; None lets FFmpeg choose (images: one per core, at most 8). 1 by
             default: the analysis keeps every core busy anyway, and one decoder thread spends a quarter
@@ -96,6 +98,7 @@ class SeeTrekConfig:
     scale: str = "relative"
     bev_plane: str = "xz"
     reader: str = "auto"
+    frame_rate: Optional[float] = None
     decoder_threads: Optional[int] = 1
     chunk_size: int = 8
     preset: str = "default"
@@ -120,6 +123,8 @@ class SeeTrekConfig:
             (self.bev_plane in ("xz", "xy"), "bev_plane must be 'xz' or 'xy'"),
             (self.reader in ("auto", "decord", "pyav"), "reader must be 'auto', 'decord' or 'pyav'"),
             (self.chunk_size >= 1, "chunk_size must be >= 1"),
+            (self.frame_rate is None or (isinstance(self.frame_rate, (int, float)) and not isinstance(self.frame_rate, bool)
+                                         and 0 < self.frame_rate < float("inf")), "frame_rate must be None or a number > 0"),
             (self.decoder_threads is None or (isinstance(self.decoder_threads, int) and self.decoder_threads >= 1),
              "decoder_threads must be None or an int >= 1"),
             (isinstance(self.feature_thread, bool), "feature_thread must be a bool"),
@@ -149,5 +154,5 @@ class SeeTrekConfig:
     def analysis_key(self) -> dict:
         """The settings that change a VideoAnalysis (for caching): everything but selection/drawing."""
         names = ("interval", "detector", "detector_size", "confidence", "iou", "detection_stride", "intrinsics",
-                 "fov_degrees", "odometry_width", "max_features", "scale", "objects")
+                 "fov_degrees", "odometry_width", "max_features", "scale", "objects", "frame_rate")
         return {name: getattr(self, name) for name in names}

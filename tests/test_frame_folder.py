@@ -119,6 +119,28 @@ def test_a_folder_of_several_kinds_is_narrowed_by_a_pattern(frames, tmp_path):
         assert source.info.name == f"{tmp_path.name}/seq-01/frame-*.color.png"  # its last two folders, the pattern
 
 
+@pytest.mark.parametrize("unit, first, step", [
+    (1e-9, 1403636579763555584, 50_000_000),  # EuRoC: nanoseconds, at 20 a second
+    (1e-3, 1700000000123, 33),  # a phone app: Unix milliseconds, at about 30 a second
+])
+def test_whole_number_timestamps_are_told_from_frame_numbers(frames, tmp_path, unit, first, step):
+    for index in range(4):
+        save(frames[index], tmp_path / f"{first + index * step}.png")
+    with open_video(tmp_path) as source:
+        assert source.info.fps == pytest.approx(1 / (step * unit))
+        assert source.frame_times([3]).tolist() == pytest.approx([3 * step * unit])
+        assert source.frame_numbers([0, 3]).tolist() == [0, 3]  # not frame numbers
+
+
+def test_whole_numbers_of_no_rate_are_shown_one_after_another(frames, tmp_path):
+    for index in range(3):  # too many digits for a long; no unit gives a frame rate
+        save(frames[index], tmp_path / f"{10**19 * (index + 1)}.png")
+    with pytest.warns(UserWarning, match="shown one after another"):
+        source = open_video(tmp_path)
+    with source:
+        assert source.info.fps == 30.0 and torch.equal(source.read([0, 1, 2]), frames[:3])
+
+
 def test_names_that_are_not_seconds_and_a_stray_image(frames, tmp_path):
     renders, arkit, multi = (tmp_path / name for name in ("renders", "arkit", "scans"))
     renders.mkdir()

@@ -265,6 +265,21 @@ def test_bad_poses_fail_clearly_or_leave_frames_out(walk_poses, tmp_path):
     late.write_text("\n".join(f"{100 + i / 30:.6f} 0 0 0 0 0 0 1" for i in range(90)))
     with pytest.raises(InputError, match="late.txt: no pose within"):
         sampled_poses(late, frames, times, 30.0, 90)
+    rows = [line for line in tum.read_text().splitlines() if line.strip() and not line.startswith("#")]
+    gap = tmp_path / "gap.txt"  # motion capture lost the camera for frames 30-50
+    gap.write_text("\ufeff" + "\n".join(row for row in rows if not 30 / 30 <= float(row.split()[0]) <= 50 / 30))
+    with pytest.warns(UserWarning, match="3 of 12 sampled frames have no finite rigid pose; they keep the last"), \
+            pytest.warns(UserWarning, match="gap.txt: 3 of 12 sampled frames have no pose within 0.017 s"):
+        rotations, centers, known = sampled_poses(gap, frames, times, 30.0, 90)  # the BOM of Windows' notepad
+    assert known.tolist() == [frame not in (32, 40, 48) for frame in frames.tolist()]
+    assert torch.isfinite(centers).all()
+    short = tmp_path / "short.txt"
+    short.write_text("\n".join(" ".join(row.split()[:7]) for row in rows))  # a TUM file without qw
+    with pytest.raises(InputError, match=r"short.txt: not a TUM trajectory.*line 1 has 7 values, not 8"):
+        sampled_poses(short, frames, times, 30.0, 90)
+    every_10th = sampled_poses(matrices, torch.arange(0, 9), torch.arange(0, 9) / 3.0, 3.0, 9, torch.arange(0, 90, 10))
+    truth = torch.linalg.inv(matrices[0]) @ matrices[::10]  # a pose per ScanNet frame for images of every 10th
+    assert torch.allclose(every_10th[1].double(), truth[:, :3, 3], atol=1e-6)
     mixed = tmp_path / "mixed.traj"
     mixed.write_text("0.0 0 0 0 0 0 0\n0.1 0 0 0 0 0 0 1\n")  # an ARKitScenes line, then a TUM one
     with pytest.raises(InputError, match="mixed.traj: not a TUM trajectory.*line 2 has 8 values, not 7"):

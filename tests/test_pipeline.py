@@ -191,6 +191,21 @@ def test_a_folder_of_frames_is_analysed_as_its_frames_and_cached_by_them(built_d
     (color / "tmp.png").rename(color / "1.png")
     assert content_hash(color) != before  # two frames swapped: another video
 
+
+def test_frame_rate_times_tensors_and_frames_named_by_number(built_detector, walk_video):
+    from seetrek_torch import ConfigError
+    from seetrek_torch.video import open_video
+
+    with open_video(walk_video) as source:
+        frames = source.read(list(range(24)))
+    analysis = SeeTrek(interval=4, frame_rate=10.0).analyze(frames)  # a KITTI-style 10 frames a second
+    assert analysis.fps == 10.0 and analysis.frame_times.tolist() == pytest.approx([0.0, 0.4, 0.8, 1.2, 1.6, 2.0])
+    assert SeeTrek(interval=4).analyze(frames).fps == 30.0
+    assert SeeTrek(frame_rate=10.0).config.analysis_key() != SeeTrek().config.analysis_key()  # cached apart
+    for bad in (0, -1.0, True, "30"):
+        with pytest.raises(ConfigError, match="frame_rate"):
+            SeeTrek(frame_rate=bad)
+
 def test_bad_inputs_raise_clear_errors(built_detector, tmp_path, corrupt_video):
     seetrek = SeeTrek()
     with pytest.raises(VideoReadError, match="missing.mp4"):

@@ -36,11 +36,13 @@ def sampled_poses(poses: PosesInput, frame_indices: torch.Tensor, times: torch.T
     """The given poses of the sampled frames, relative to the first of them that has one.
 
     Args:
-        poses: a TUM or ARKitScenes trajectory file, a (T, 4, 4) tensor per source frame, or a folder of
-            per-frame 4x4 text files.
+        poses: a TUM or ARKitScenes (``.traj``) trajectory file, a (T, 4, 4) tensor, or a folder of per-frame
+            4x4 text files. The tensor has a pose per source frame, or, where images are named by frame number
+            with gaps (ScanNet's every 10th), a pose per number if it has more rows than the source has frames.
         frame_indices: (M,) long source frame numbers of the sampled frames.
         times: (M,) float64 seconds at which they are shown, on the poses' clock (a trajectory file's timestamps are
-            matched to these, within half a frame at ``fps``).
+            matched to these, within half a frame at ``fps`` and half the trajectory's median spacing, and at
+            least 10 ms; frames with none that near keep the last known pose, with a warning).
         fps, num_frames: of the source (its mean frame rate).
         frame_numbers: (M,) long numbers the frames' pose files go by (images named by frame number: ScanNet's
             ``color/20.jpg`` is ``pose/20.txt``, see :meth:`~seetrek_torch.video.VideoSource.frame_numbers`);
@@ -81,10 +83,12 @@ def _matrices(poses: PosesInput, frame_indices: torch.Tensor, frame_numbers: tor
         if poses.ndim != 3 or poses.shape[1:] != (4, 4) or not poses.is_floating_point():
             raise InputError(f"poses tensor must be float (T, 4, 4), one per source frame, got "
                              f"{poses.dtype} {tuple(poses.shape)}")
-        if poses.shape[0] <= int(frame_indices.max()):
+        rows = frame_numbers if poses.shape[0] > num_frames and poses.shape[0] > int(frame_numbers.max()) \
+            else frame_indices  # a pose per number of images named with gaps, else per frame
+        if poses.shape[0] <= int(rows.max()):
             raise InputError(f"poses tensor has {poses.shape[0]} poses; the video's sampled frames reach "
-                             f"frame {int(frame_indices.max())} of {num_frames}")
-        return poses[frame_indices].double()
+                             f"frame {int(rows.max())} of {num_frames}")
+        return poses[rows].double()
     if not isinstance(poses, (str, os.PathLike)):
         raise InputError(f"poses must be a TUM or ARKitScenes trajectory file, a folder of 4x4 text files or a "
                          f"(T, 4, 4) tensor, got {type(poses).__name__}")
@@ -122,16 +126,17 @@ def _pose_file(folder: Path, files: dict[int, Path], frame: int) -> torch.Tensor
 
 
 def _timed_file(path: Path, times: torch.Tensor, fps: float) -> torch.Tensor:
-    """The poses of a TUM or ARKitScenes trajectory nearest to ``times`` (seconds), within half a frame interval
-    (and 10 ms); which of the two by the values on a line (8: TUM, 7: ARKitScenes)."""
-    rows = []
+    """The poses of a TUM or ARKitScenes (``.traj``) trajectory nearest to ``times`` (seconds), within half a frame
+    interval and half the trajectory's median spacing (and at least 10 ms); NaN where there is none, an
+    InputError where no frame has one."""
+    rows, expected = [], 7 if path.suffix.lower() == ".traj" else 8
     try:
-        for number, line in enumerate(path.read_text().splitlines(), 1):
+        for number, line in enumerate(path.read_text(encoding="utf-8-sig").splitlines(), 1):
             if line.strip() and not line.lstrip().startswith("#"):
                 values = [float(v) for v in line.split()]
-                if len(values) not in _FORMATS or (rows and len(values) != len(rows[0])):
-                    raise ValueError(f"line {number} has {len(values)} values, not "
-                                     f"{len(rows[0]) if rows else ' or '.join(map(str, _FORMATS))}")
+                if len(values) != expected:
+                    raise ValueError(f"line {number} has {len(values)} values, not {expected} (8: TUM; 7: "
+                                     f"ARKitScenes, in a .traj file)")
                 rows.append(values)
     except (OSError, UnicodeDecodeError, ValueError) as error:
         raise InputError(f"poses {path}: not a TUM trajectory (timestamp tx ty tz qx qy qz qw) or an ARKitScenes "
@@ -145,14 +150,23 @@ def _timed_file(path: Path, times: torch.Tensor, fps: float) -> torch.Tensor:
     left = (right - 1).clamp(min=0)
     nearest = torch.where((stamps[left] - times).abs() <= (stamps[right] - times).abs(), left, right)
     gap = (stamps[nearest] - times).abs()
-    tolerance = max(0.5 / fps, 0.01)
-    if bool((gap > tolerance).any()):
+    spacing = float(stamps.diff().median()) if len(stamps) > 1 else float("inf")
+    tolerance = max(min(0.5 / fps, 0.5 * spacing), 0.01)
+    missed = gap > tolerance
+    if bool(missed.all()):
         worst = int(gap.argmax())
         raise InputError(f"poses {path}: no pose within {tolerance:.3f} s of the sampled frame at "
                          f"{float(times[worst]):.3f} s (nearest {float(stamps[nearest[worst]]):.3f} s); timestamps "
                          f"must be seconds on the video's clock (from its first frame, or the seconds its images are "
                          f"named by), covering {float(times[0]):.2f}-{float(times[-1]):.2f} s")
-    return _FORMATS[table.shape[1]](table[nearest, 1:])
+    matrices = _FORMATS[table.shape[1]](table[nearest, 1:])
+    if bool(missed.any()):
+        warnings.warn(f"poses {path}: {int(missed.sum())} of {len(times)} sampled frames have no pose within "
+                      f"{tolerance:.3f} s (the trajectory covers {float(stamps[0]):.3f}-{float(stamps[-1]):.3f} s, "
+                      f"with gaps up to {float(stamps.diff().max()) if len(stamps) > 1 else 0.0:.3f} s)",
+                      stacklevel=4)
+        matrices[missed] = float("nan")  # left to the rigidity check: the frames keep the last known pose
+    return matrices
 
 
 def _tum_matrices(values: torch.Tensor) -> torch.Tensor:
@@ -179,7 +193,7 @@ def _arkitscenes_matrices(values: torch.Tensor) -> torch.Tensor:
     return matrices
 
 
-_FORMATS = {8: _tum_matrices, 7: _arkitscenes_matrices}  # values per line: the timestamp and the pose
+_FORMATS = {8: _tum_matrices, 7: _arkitscenes_matrices}  # by the values on a line: the timestamp and the pose
 
 
 def _rigid(matrices: torch.Tensor) -> torch.Tensor:

@@ -21,8 +21,9 @@ from .results import ANALYSIS_VERSION, SeeTrekResult, VideoAnalysis
 
 __all__ = ["AnalysisCache", "content_hash", "encode_cached", "json_value", "CACHE_VERSION"]
 
-CACHE_VERSION = 3  # 2: frames as shown (display matrix, pixel aspect, HDR tone mapping); 3: the stream players
-# show (not a still track), MPEG-TS through PyAV, no frames the decoder drops
+CACHE_VERSION = 4  # 2: frames as shown (display matrix, pixel aspect, HDR tone mapping); 3: the stream players
+# show (not a still track), MPEG-TS through PyAV, no frames the decoder drops; 4: image sequences timed by the
+# numbers or seconds in their names
 _CHUNK = 1 << 20
 
 

@@ -50,8 +50,10 @@ class SeeTrek(torch.nn.Module):
         )  # single-threaded calls, config.detector_threads of them at once (see analyze_source)
 
     def open(self, video: Any) -> VideoSource:
-        """Open a path or wrap a (T, 3, H, W) uint8 tensor with this configuration's reader and decoder threads."""
-        return open_video(video, reader=self.config.reader, decoder_threads=self.config.decoder_threads)
+        """Open a path or wrap a (T, 3, H, W) uint8 tensor with this configuration's reader, frame rate and decoder
+        threads."""
+        c = self.config
+        return open_video(video, reader=c.reader, fps=c.frame_rate, decoder_threads=c.decoder_threads)
 
     @contextmanager
     def _opened(self, video: Any) -> Iterator[VideoSource]:

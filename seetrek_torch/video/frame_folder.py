@@ -47,7 +47,7 @@ _AHEAD_PER_THREAD = 2  # images a scan decodes ahead of the one it yields, per t
 class FrameFolderVideo(VideoSource):
     """The images of a folder, or those a glob pattern matches, as the frames of a video."""
 
-    def __init__(self, path: str, fps: float = 30.0, threads: int | None = None) -> None:
+    def __init__(self, path: str, fps: float, threads: int | None = None) -> None:
         if not fps > 0:
             raise InputError(f"{path}: fps must be > 0, got {fps}")
         self._path = path
@@ -115,6 +115,7 @@ def decoded_ahead(decode: Callable[[int], Tensor], indices: Sequence[int], threa
     """``decode(index)`` of each of ``indices``, in order, at most ``ahead`` of them decoded or decoding at a time
     on ``threads`` daemon threads; a decode's exception is raised in its turn. Closing the iterator stops the
     threads once their current image is done."""
+    ahead = max(1, ahead)
     results: dict[int, tuple[Tensor | None, BaseException | None]] = {}
     waiting: deque[int] = deque()  # places handed out, not yet taken by a thread
     ready = threading.Condition()

@@ -9,7 +9,10 @@ kind beside the frames (a ``preview.png``) are left out with a warning.
 - **Seconds**: names that all end in a number after a ``_``, ``-`` or space, or are one (TUM's
   ``1305031102.175304.png``, ARKitScenes' ``41069021_3051.384.png``), at least one of them with decimals, all
   distinct and at a mean rate of 0.01 to 1000 a second, are seconds: the frames are ordered and timed by them.
-  A version or shot number (``render_v2.1001.png``, ``shot010.0001.png``) is not.
+  A version or shot number (``render_v2.1001.png``, ``shot010.0001.png``) is not. Whole numbers of 10 digits
+  or more are timestamps too (EuRoC's nanoseconds, a phone app's Unix milliseconds), in the first of seconds,
+  milliseconds, microseconds and nanoseconds that gives a mean rate of 1 to 1000 a second; at none, the
+  frames are shown one after another, with a warning.
 - **Order**: otherwise by the numbers in the path (``2.jpg`` before ``10.jpg``; a pattern over several folders
   takes one folder after another), text compared without case, ties by the path.
 - **Frame numbers**: the last number of each name (ScanNet's ``20.jpg``, 7-Scenes' ``frame-000020.color.png``),
@@ -41,6 +44,9 @@ _DIGITS = re.compile(r"(\d+)")  # a group: split() keeps the numbers
 _NUMBER = re.compile(r"\d+(?:\.\d+)?")  # a kind's names differ only in these
 _SECONDS = re.compile(r"(?:^|[_\- ])(\d+(?:\.\d+)?)$")
 _RATES = (0.01, 1000.0)  # frames a second that names read as seconds may give
+_WHOLE_RATES = (1.0, 1000.0)  # the same for whole-number timestamps, narrow enough to tell their unit
+_UNITS = (1.0, 1e-3, 1e-6, 1e-9)  # of whole-number timestamps, in seconds, tried in turn
+_TIMESTAMPS_FROM = 10**9  # whole numbers this large are timestamps, not frame numbers (a billion frames)
 _VIDEO_SUFFIXES = (".mp4", ".mov", ".mkv", ".avi", ".webm", ".m4v", ".ts", ".mts")
 _COLOUR_MODES = ("RGB", "RGBA", "P", "CMYK", "YCbCr", "LAB", "HSV")
 
@@ -188,24 +194,43 @@ def _pattern_of(members: list[str], files: list[str]) -> str | None:
 def _seconds_in_names(files: list[str]) -> np.ndarray | None:
     """float64 ``(T,)`` the seconds each name ends in, where they all are seconds (see the module); else None."""
     found = [_SECONDS.search(os.path.splitext(os.path.basename(file))[0]) for file in files]
-    if len(files) < 2 or not all(found) or not any("." in match.group(1) for match in found):
+    if len(files) < 2 or not all(found):
         return None
-    seconds = np.array([float(match.group(1)) for match in found])
+    texts = [match.group(1) for match in found]
+    if any("." in text for text in texts):
+        return _at_a_rate(np.array([float(text) for text in texts]), _RATES)
+    whole = [int(text) for text in texts]
+    if min(whole) < _TIMESTAMPS_FROM:
+        return None  # frame numbers
+    for unit in _UNITS:
+        seconds = _at_a_rate(np.array([number * unit for number in whole]), _WHOLE_RATES)
+        if seconds is not None:
+            return seconds
+    warnings.warn(f"{os.path.dirname(files[0])}: the images are named by whole numbers of 10 digits or more, which "
+                  f"give no rate of 1 to 1000 a second in seconds, ms, us or ns: they are shown one after another",
+                  stacklevel=5)
+    return None
+
+
+def _at_a_rate(seconds: np.ndarray, rates: tuple[float, float]) -> np.ndarray | None:
+    """``seconds`` if they are distinct and their mean rate lies within ``rates``."""
     span = float(seconds.max() - seconds.min())
-    if len(set(seconds.tolist())) != len(seconds) or not _RATES[0] <= (len(seconds) - 1) / span <= _RATES[1]:
+    if len(set(seconds.tolist())) != len(seconds) or not rates[0] <= (len(seconds) - 1) / span <= rates[1]:
         return None
     return seconds
 
 
 def _numbers_in_names(files: list[str]) -> Tensor | None:
     """long ``(T,)`` the last whole number of each name without its suffix, where every name in frame order has
-    one and they rise; else None."""
+    one, below :data:`_TIMESTAMPS_FROM`, and they rise; else None."""
     numbers = []
     for file in files:
         found = _DIGITS.findall(os.path.splitext(os.path.basename(file))[0])
         if not found:
             return None
         numbers.append(int(found[-1]))
+    if max(numbers) >= _TIMESTAMPS_FROM:
+        return None
     rising = all(after > before for before, after in zip(numbers, numbers[1:]))
     return torch.tensor(numbers, dtype=torch.long) if rising else None
 

@@ -28,9 +28,10 @@ __all__ = ["open_video", "READERS"]
 
 
 READERS = ("auto", "decord", "pyav")
+DEFAULT_FPS = 30.0  # of frames without times of their own: ScanNet's rate
 
 
-def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: float = 30.0,
+def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: float | None = None,
                decoder_threads: int | None = None) -> VideoSource:
     """Open a video file, an image sequence, or wrap a frame tensor.
 
@@ -41,8 +42,8 @@ def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: flo
             container's frame count until a scan has measured it; PyAV reads files whose frames are not
             shown as stored, which decord turns wrongly, and streams with B-frames whose pts are their decode
             timestamps, whose frames decord reads by index wrongly); ignored for a tensor and images.
-        fps: frame rate of a tensor, and of the frame numbers images are named by (files, and images named by
-            their seconds, carry their own times).
+        fps: frame rate of a tensor, and of the frame numbers images are named by; None: 30 (files, and images
+            named by their seconds, carry their own times).
         decoder_threads: FFmpeg threads of PyAV's decoder, or threads decoding images; None: one per core.
 
     Raises:
@@ -55,6 +56,7 @@ def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: flo
         raise InputError(f"open_video: reader must be one of {READERS}, got {reader!r}")
     if decoder_threads is not None and not (isinstance(decoder_threads, int) and decoder_threads >= 1):
         raise InputError(f"open_video: decoder_threads must be None or an int >= 1, got {decoder_threads!r}")
+    fps = DEFAULT_FPS if fps is None else fps
     if isinstance(video, Tensor):
         return TensorVideo(video, fps)
     if not isinstance(video, (str, os.PathLike)):
