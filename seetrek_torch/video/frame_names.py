@@ -9,10 +9,10 @@ kind beside the frames (a ``preview.png``) are left out with a warning.
 - **Seconds**: names that all end in a number after a ``_``, ``-`` or space, or are one (TUM's
   ``1305031102.175304.png``, ARKitScenes' ``41069021_3051.384.png``), at least one of them with decimals, all
   distinct and at a mean rate of 0.01 to 1000 a second, are seconds: the frames are ordered and timed by them.
-  A version or shot number (``render_v2.1001.png``, ``shot010.0001.png``) is not. Whole numbers of 10 digits
-  or more are timestamps too (EuRoC's nanoseconds, a phone app's Unix milliseconds), in the first of seconds,
-  milliseconds, microseconds and nanoseconds that gives a mean rate of 1 to 1000 a second; at none, the
-  frames are shown one after another, with a warning.
+  A version or shot number (``render_v2.1001.png``, ``shot010.0001.png``) is not. Whole numbers from a
+  billion up (10 digits, zero-padding aside) are timestamps too (EuRoC's nanoseconds, a phone app's Unix
+  milliseconds), in the first of seconds, milliseconds, microseconds and nanoseconds that gives a mean rate of
+  1 to 1000 a second; at none, the frames are shown one after another, with a warning.
 - **Order**: otherwise by the numbers in the path (``2.jpg`` before ``10.jpg``; a pattern over several folders
   takes one folder after another), text compared without case, ties by the path.
 - **Frame numbers**: the last number of each name (ScanNet's ``20.jpg``, 7-Scenes' ``frame-000020.color.png``),
@@ -206,7 +206,7 @@ def _seconds_in_names(files: list[str]) -> np.ndarray | None:
         seconds = _at_a_rate(np.array([number * unit for number in whole]), _WHOLE_RATES)
         if seconds is not None:
             return seconds
-    warnings.warn(f"{os.path.dirname(files[0])}: the images are named by whole numbers of 10 digits or more, which "
+    warnings.warn(f"{os.path.dirname(files[0])}: the images are named by whole numbers from a billion up, which "
                   f"give no rate of 1 to 1000 a second in seconds, ms, us or ns: they are shown one after another",
                   stacklevel=5)
     return None
