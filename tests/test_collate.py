@@ -3,6 +3,7 @@
 import json
 import shutil
 
+import numpy as np
 import pytest
 import torch
 from torch.utils.data import DataLoader
@@ -151,6 +152,13 @@ def test_cache_key_follows_content_and_analysis_settings(seetrek, short_videos, 
     assert cache.path(copy, seetrek.config) != cache.path(copy, seetrek.config.replace(detection_stride=2))
     frames = torch.zeros(4, 3, 8, 8, dtype=torch.uint8)
     assert content_hash(frames) == content_hash(frames.clone()) != content_hash(frames + 1)
+    matrix = [[500.0, 0.0, 80.0], [0.0, 500.0, 60.0], [0.0, 0.0, 1.0]]  # numpy's calibration arrays key as lists
+    keyed = {cache.path(copy, seetrek.config.replace(intrinsics=value))
+             for value in (matrix, np.array(matrix), torch.tensor(matrix, dtype=torch.float64))}
+    assert len(keyed) == 1
+    four = [500.0, 500.0, 80.0, 60.0]
+    assert cache.path(copy, seetrek.config.replace(intrinsics=[np.float64(v) for v in four])) == \
+        cache.path(copy, seetrek.config.replace(intrinsics=four))
 
 
 def test_unusable_cache_entries_are_recomputed_with_a_warning(seetrek, short_videos, analysis_cache_dir, tmp_path):

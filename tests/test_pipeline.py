@@ -192,6 +192,22 @@ def test_a_folder_of_frames_is_analysed_as_its_frames_and_cached_by_them(built_d
     assert content_hash(color) != before  # two frames swapped: another video
 
 
+def test_intrinsics_as_calibration_files_give_them(tmp_path):
+    import numpy as np
+
+    from seetrek_torch.geometry.intrinsics import parse_intrinsics
+
+    scannet = tmp_path / "intrinsic_color.txt"  # ScanNet's intrinsic/: the camera matrix padded to 4x4
+    scannet.write_text("1169.621094 0.000000 646.295044 0.000000\n0.000000 1167.105103 489.927032 0.000000\n"
+                       "0.000000 0.000000 1.000000 0.000000\n0.000000 0.000000 0.000000 1.000000\n")
+    matrix = parse_intrinsics(np.loadtxt(scannet), 968, 1296)
+    assert matrix.tolist() == [[1169.621094, 0.0, 646.295044], [0.0, 1167.105103, 489.927032], [0.0, 0.0, 1.0]]
+    padded = np.eye(4)
+    padded[:3, :3], padded[0, 3] = matrix.numpy(), 0.1  # a pose-like 4x4 is not a camera matrix
+    with pytest.raises(InputError, match="padded to 4x4"):
+        parse_intrinsics(padded, 968, 1296)
+
+
 def test_frame_rate_times_tensors_and_frames_named_by_number(built_detector, walk_video):
     from seetrek_torch import ConfigError
     from seetrek_torch.video import open_video

@@ -22,7 +22,8 @@ def default_intrinsics(height: int, width: int, fov_degrees: float = 60.0) -> to
 
 
 def parse_intrinsics(value: Any, height: int, width: int, fov_degrees: float = 60.0) -> torch.Tensor:
-    """Intrinsics from a 3x3 matrix, ``(fx, fy, cx, cy)``, a dict with those keys, or None (default guess).
+    """Intrinsics from a 3x3 matrix (or ScanNet's 4x4 ``intrinsic_color.txt``, read with ``numpy.loadtxt``),
+    ``(fx, fy, cx, cy)``, a dict with those keys, or None (default guess).
 
     Returns:
         (3, 3) float64 camera matrix at source resolution.
@@ -41,8 +42,11 @@ def parse_intrinsics(value: Any, height: int, width: int, fov_degrees: float = 6
     if matrix.shape == (4,):
         fx, fy, cx, cy = matrix.tolist()
         matrix = torch.tensor([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    if matrix.shape == (4, 4) and matrix[3].tolist() == [0.0, 0.0, 0.0, 1.0] and matrix[:3, 3].tolist() == [0.0] * 3:
+        matrix = matrix[:3, :3]  # the camera matrix padded to 4x4, as ScanNet writes it
     if matrix.shape != (3, 3):
-        raise InputError(f"intrinsics must be a 3x3 matrix or (fx, fy, cx, cy), got shape {tuple(matrix.shape)}")
+        raise InputError(f"intrinsics must be a 3x3 matrix (or one padded to 4x4) or (fx, fy, cx, cy), got shape "
+                         f"{tuple(matrix.shape)}")
     if not torch.isfinite(matrix).all():
         raise InputError(f"intrinsics contain non-finite values: {matrix.tolist()}")
     if matrix[0, 0] <= 0 or matrix[1, 1] <= 0:

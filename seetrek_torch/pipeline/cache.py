@@ -60,8 +60,9 @@ def content_hash(video: Union[str, os.PathLike, torch.Tensor]) -> str:
 
 
 def json_value(value: Any) -> Any:
-    """``default=`` for json.dumps: tensors as nested lists, paths as strings (settings such as intrinsics)."""
-    if isinstance(value, torch.Tensor):
+    """``default=`` for json.dumps: tensors and numpy arrays as nested lists, numpy numbers as numbers, paths as
+    strings (settings such as intrinsics: ``numpy.loadtxt`` of a calibration file)."""
+    if isinstance(value, (torch.Tensor, np.ndarray, np.generic)):
         return value.tolist()
     if isinstance(value, os.PathLike):
         return os.fspath(value)
