@@ -23,9 +23,7 @@ are the frames, their order, and the seconds or frame numbers in their names: :m
 from __future__ import annotations
 
 import os
-import threading
-from collections import deque
-from typing import Callable, Iterator, Sequence
+from typing import Iterator, Sequence
 
 import numpy as np
 import torch
@@ -33,7 +31,7 @@ from PIL import Image, ImageOps
 from torch import Tensor
 
 from ..errors import InputError, VideoReadError
-from ..runtime.threads import available_cores
+from ..runtime.threads import available_cores, map_ahead
 from .frame_names import image_sequence, sequence_name
 from .source import VideoInfo, VideoSource
 from .watchdog import beat
@@ -68,11 +66,6 @@ class FrameFolderVideo(VideoSource):
         super().__init__(VideoInfo(float(fps), len(self._files), first.shape[1], first.shape[2], sequence_name(path)))
 
     @property
-    def files(self) -> list[str]:
-        """The image of each frame, in frame order."""
-        return list(self._files)
-
-    @property
     def clock_start(self) -> float:
         return self._clock_start
 
@@ -91,7 +84,7 @@ class FrameFolderVideo(VideoSource):
 
     def _scan(self, interval: int, grey_size: tuple[int, int] | None) -> Iterator[tuple[int, Tensor, None]]:
         indices = range(0, len(self._files), interval)
-        frames = decoded_ahead(self._frame, indices, self._threads, self._threads * _AHEAD_PER_THREAD)
+        frames = map_ahead(self._frame, indices, self._threads, self._threads * _AHEAD_PER_THREAD, "seetrek-image")
         for index, frame in zip(indices, frames):
             yield index, frame, None
 
@@ -109,53 +102,6 @@ class FrameFolderVideo(VideoSource):
 
     def _times(self) -> Tensor | None:
         return self._seconds
-
-
-def decoded_ahead(decode: Callable[[int], Tensor], indices: Sequence[int], threads: int, ahead: int) -> Iterator[Tensor]:
-    """``decode(index)`` of each of ``indices``, in order, at most ``ahead`` of them decoded or decoding at a time
-    on ``threads`` daemon threads; a decode's exception is raised in its turn. Closing the iterator stops the
-    threads once their current image is done."""
-    ahead = max(1, ahead)
-    results: dict[int, tuple[Tensor | None, BaseException | None]] = {}
-    waiting: deque[int] = deque()  # places handed out, not yet taken by a thread
-    ready = threading.Condition()
-    stopped = False
-
-    def work() -> None:
-        while True:
-            with ready:
-                ready.wait_for(lambda: waiting or stopped)
-                if stopped:
-                    return
-                place = waiting.popleft()
-            try:
-                outcome = (decode(indices[place]), None)
-            except BaseException as error:  # noqa: BLE001 - raised in the consumer, in its turn
-                outcome = (None, error)
-            with ready:
-                results[place] = outcome
-                ready.notify_all()
-
-    workers = [threading.Thread(target=work, name="seetrek-image", daemon=True) for _ in range(max(1, threads))]
-    for worker in workers:
-        worker.start()
-    handed = 0
-    try:
-        for place in range(len(indices)):
-            with ready:
-                while handed < min(place + ahead, len(indices)):
-                    waiting.append(handed)
-                    handed += 1
-                ready.notify_all()
-                ready.wait_for(lambda: place in results)
-                frame, error = results.pop(place)
-            if error is not None:
-                raise error
-            yield frame
-    finally:
-        with ready:
-            stopped = True
-            ready.notify_all()
 
 
 def _decoded_image(path: str) -> Tensor:
