@@ -14,7 +14,6 @@ without a pose, with a warning; the poses come out relative to the first frame t
 from __future__ import annotations
 
 import os
-import re
 import warnings
 from pathlib import Path
 from typing import Union
@@ -23,12 +22,12 @@ import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix, quaternion_to_rotation_matrix
 
 from ..errors import InputError
+from ..video.frame_names import frame_number
 
 __all__ = ["sampled_poses", "PosesInput"]
 
 PosesInput = Union[str, os.PathLike, torch.Tensor]
 _RIGID_TOLERANCE = 1e-3
-_NUMBER = re.compile(r"\d+")
 
 
 def sampled_poses(poses: PosesInput, frame_indices: torch.Tensor, times: torch.Tensor, fps: float, num_frames: int,
@@ -105,9 +104,8 @@ def _pose_files(folder: Path) -> dict[int, Path]:
     """The text files of a pose folder by the last number in their names (``20.txt``, ``frame-000020.pose.txt``)."""
     files: dict[int, Path] = {}
     for path in folder.iterdir():
-        found = _NUMBER.findall(path.stem) if path.suffix.lower() == ".txt" and not path.name.startswith(".") else []
-        if found:
-            number = int(found[-1])
+        number = frame_number(path.name) if path.suffix.lower() == ".txt" and not path.name.startswith(".") else None
+        if number is not None:
             if number in files:
                 raise InputError(f"poses {folder}: {files[number].name} and {path.name} both name frame {number}")
             files[number] = path

@@ -36,7 +36,7 @@ from torch import Tensor
 
 from ..errors import VideoReadError
 
-__all__ = ["IMAGE_SUFFIXES", "ImageSequence", "image_sequence", "is_frame_sequence", "sequence_name"]
+__all__ = ["IMAGE_SUFFIXES", "ImageSequence", "frame_number", "image_sequence", "is_frame_sequence", "sequence_name"]
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff")
 _GLOB_CHARACTERS = re.compile(r"[*?\[]")
@@ -220,16 +220,18 @@ def _at_a_rate(seconds: np.ndarray, rates: tuple[float, float]) -> np.ndarray | 
     return seconds
 
 
+def frame_number(file: str) -> int | None:
+    """The last whole number of a file's name without its suffix (ScanNet's ``20.jpg`` and ``pose/20.txt``,
+    7-Scenes' ``frame-000020.color.png`` and ``frame-000020.pose.txt``: 20), or None."""
+    found = _DIGITS.findall(os.path.splitext(os.path.basename(file))[0])
+    return int(found[-1]) if found else None
+
+
 def _numbers_in_names(files: list[str]) -> Tensor | None:
     """long ``(T,)`` the last whole number of each name without its suffix, where every name in frame order has
     one, below :data:`_TIMESTAMPS_FROM`, and they rise; else None."""
-    numbers = []
-    for file in files:
-        found = _DIGITS.findall(os.path.splitext(os.path.basename(file))[0])
-        if not found:
-            return None
-        numbers.append(int(found[-1]))
-    if max(numbers) >= _TIMESTAMPS_FROM:
+    numbers = [frame_number(file) for file in files]
+    if None in numbers or max(numbers) >= _TIMESTAMPS_FROM:
         return None
     rising = all(after > before for before, after in zip(numbers, numbers[1:]))
     return torch.tensor(numbers, dtype=torch.long) if rising else None
