@@ -30,7 +30,7 @@ import torch
 from PIL import Image, ImageOps
 from torch import Tensor
 
-from ..errors import InputError, VideoReadError
+from ..errors import VideoReadError
 from ..runtime.threads import available_cores, map_ahead
 from .frame_names import image_sequence, sequence_name
 from .source import VideoInfo, VideoSource
@@ -46,8 +46,6 @@ class FrameFolderVideo(VideoSource):
     """The images of a folder, or those a glob pattern matches, as the frames of a video."""
 
     def __init__(self, path: str, fps: float, threads: int | None = None) -> None:
-        if not fps > 0:
-            raise InputError(f"{path}: fps must be > 0, got {fps}")
         self._path = path
         self._threads = threads or min(available_cores(), MAX_THREADS)
         sequence = image_sequence(path)
@@ -62,7 +60,6 @@ class FrameFolderVideo(VideoSource):
             fps = (len(self._files) - 1) / float(seconds[-1] - seconds[0])
         self._seconds = None if seconds is None else seconds - seconds[0]
         first = _decoded_image(self._files[0])
-        self._size = tuple(first.shape[1:])
         super().__init__(VideoInfo(float(fps), len(self._files), first.shape[1], first.shape[2], sequence_name(path)))
 
     @property
@@ -76,9 +73,10 @@ class FrameFolderVideo(VideoSource):
     def _frame(self, index: int) -> Tensor:
         """uint8 ``(3, H, W)`` of frame ``index``, checked for the first image's size."""
         frame = _decoded_image(self._files[index])
-        if tuple(frame.shape[1:]) != self._size:
+        height, width = self.info.size
+        if tuple(frame.shape[1:]) != (height, width):
             raise VideoReadError(f"{self._files[index]}: is {frame.shape[2]}x{frame.shape[1]}, the first image "
-                                 f"{os.path.basename(self._files[0])} {self._size[1]}x{self._size[0]}: the images "
+                                 f"{os.path.basename(self._files[0])} {width}x{height}: the images "
                                  f"of {self._path} must all have one size")
         return frame
 

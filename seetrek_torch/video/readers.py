@@ -47,7 +47,7 @@ def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: flo
         decoder_threads: FFmpeg threads of PyAV's decoder, or threads decoding images; None: one per core.
 
     Raises:
-        InputError: a tensor of the wrong dtype or shape, or an unknown reader.
+        InputError: a tensor of the wrong dtype or shape, an unknown reader, or an fps that is not > 0.
         VideoReadError: a file that is missing, empty, unreadable, or holds no frames; a folder or pattern
             that cannot be listed, without images or with several kinds of them (an unreadable image, or one of
             another size than the first, raises when it is read).
@@ -57,6 +57,8 @@ def open_video(video: str | os.PathLike | Tensor, reader: str = "auto", fps: flo
     if decoder_threads is not None and not (isinstance(decoder_threads, int) and decoder_threads >= 1):
         raise InputError(f"open_video: decoder_threads must be None or an int >= 1, got {decoder_threads!r}")
     fps = DEFAULT_FPS if fps is None else fps
+    if not (isinstance(fps, (int, float)) and not isinstance(fps, bool) and 0 < fps < float("inf")):
+        raise InputError(f"open_video: fps must be a number > 0, got {fps!r}")
     if isinstance(video, Tensor):
         return TensorVideo(video, fps)
     if not isinstance(video, (str, os.PathLike)):

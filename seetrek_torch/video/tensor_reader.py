@@ -30,8 +30,6 @@ class TensorVideo(VideoSource):
             problem = f"must have 3 (RGB) channels in dimension 1, got shape {tuple(frames.shape)}"
         elif 0 in frames.shape:
             problem = f"holds no frames or no pixels, shape {tuple(frames.shape)}"
-        elif not fps > 0:
-            problem = f"fps must be > 0, got {fps}"
         if problem:
             raise InputError(f"video tensor: {problem}")
         super().__init__(VideoInfo(float(fps), frames.shape[0], frames.shape[2], frames.shape[3], "tensor"))
